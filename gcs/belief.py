@@ -49,7 +49,9 @@ class BeliefMap:
         pad: int,
         sensor_max_range_m: float,
         sectors: int,
+        wall_distance_cap_m: float = 2.0,
     ) -> None:
+        """``wall_distance_cap_m``: :meth:`wall_distance` reports at most this (≥ this cap)."""
         self.grid = grid
         self.pad = pad
         ny, nx = grid.shape
@@ -74,6 +76,12 @@ class BeliefMap:
         self.fine = FINE_FACTOR
         self.surface = np.zeros((self.shape[0] * FINE_FACTOR, self.shape[1] * FINE_FACTOR), bool)
         self.version = 0  # bumped whenever free/occupied change
+        # Wall distance is kept up to date where the surface changed, within the cap of it.
+        self._wall_step = 2  # fine cells per wall-distance raster cell
+        self._wall_cell = FINE_FACTOR // self._wall_step  # wall-distance raster cells per cell
+        self._wall_cap = math.ceil(wall_distance_cap_m * self._wall_cell / grid.resolution)
+        self._wall_cells = np.zeros(self.shape, dtype=np.int32)
+        self._surface_changed = np.array([0, 0, *self.shape], dtype=np.int64)  # all, at first
         self._solid: tuple[int, np.ndarray, np.ndarray] | None = None  # per map version
 
     # ----- geometry --------------------------------------------------------------------------
@@ -128,15 +136,29 @@ class BeliefMap:
         return self.known_free & ~self.occupied & (wall_distance >= clearance_m)
 
     def wall_distance(self) -> np.ndarray:
-        """Distance (m) from each cell centre to the nearest sensed surface or the outline.
+        """Distance (m) from each cell centre to the nearest sensed surface or the outline,
+        capped at ``wall_distance_cap_m``.
 
         From the fine surface raster (at 2 fine cells), not from occupied cells: a 1.4 m door
-        is 0.7 m from each jamb, which whole cells would round away.
+        is 0.7 m from each jamb, which whole cells would round away. Only cells within the cap
+        of a surface sample marked since the last call are computed again.
         """
-        step = 2
-        cell = self.fine // step  # raster cells per grid cell
-        centre = kernels.wall_distance_at_centres(self.surface, ~self.inside, step, cell)
-        return centre * (self.resolution / cell)
+        y0, x0, y1, x1 = self._surface_changed
+        if y0 < y1 and x0 < x1:
+            reach = math.ceil(self._wall_cap / self._wall_cell) + 1
+            window = np.array(
+                [max(y0 - reach, 0), max(x0 - reach, 0),
+                 min(y1 + reach, self.shape[0]), min(x1 + reach, self.shape[1])],
+                dtype=np.int64,
+            )  # fmt: skip
+            self._wall_cells[window[0] : window[2], window[1] : window[3]] = (
+                kernels.wall_distance_at_centres(
+                    self.surface, ~self.inside, self._wall_step, self._wall_cell, window,
+                    self._wall_cap,
+                )
+            )  # fmt: skip
+            self._surface_changed[:] = (self.shape[0], self.shape[1], 0, 0)  # nothing
+        return self._wall_cells * (self.resolution / self._wall_cell)
 
     def frontier(self, traversable: np.ndarray) -> np.ndarray:
         """Traversable cells from which a boundary with unknown space can be scanned up close.
@@ -176,6 +198,7 @@ class BeliefMap:
             self.max_range,
             self.scan_stencil.offsets.astype(np.int64),
             SURFACE_JOIN_M,
+            self._surface_changed,
         )
         self.note_scan_positions(positions)
         if changes:

@@ -197,16 +197,6 @@ class DeploymentEngine:
         self.radius_uwb = mission.uwb_los_range_m - p.stations.los_margin_m
         res = mission.grid.resolution
         pad = math.ceil(max(self.radius_uwb, mission.sensor.max_range_m) / res) + 2
-        self.belief = BeliefMap(
-            mission.grid, mission.area, pad, mission.sensor.max_range_m, mission.sensor.sectors
-        )
-        self.planner = StationPlanner(
-            self.belief,
-            self.radius_uwb,
-            p.stations.min_spacing_m,
-            p.stations.candidate_spacing_m,
-            2 * p.stations.landing_tolerance_m,
-        )
         self.sensing_stencil = DiscStencil(p.coverage.sensing_radius_m, res)
         self._sense_offsets = self.sensing_stencil.offsets.astype(np.int64)
         self._sense_parents = self.sensing_stencil.parent.astype(np.int64)
@@ -222,6 +212,24 @@ class DeploymentEngine:
         )
         # Close to a wall a site must still be reachable within the tolerance of the wall cap.
         self._tight_clearance = p.braking.obstacle_clearance_m + p.stations.landing_tolerance_m
+        self.belief = BeliefMap(
+            mission.grid,
+            mission.area,
+            pad,
+            mission.sensor.max_range_m,
+            mission.sensor.sectors,
+            # Farther from walls than any of these, wall distance makes no difference.
+            wall_distance_cap_m=max(
+                self.clearance, self._site_clearance, self._tight_clearance, WALL_COST_RANGE_M
+            ),
+        )
+        self.planner = StationPlanner(
+            self.belief,
+            self.radius_uwb,
+            p.stations.min_spacing_m,
+            p.stations.candidate_spacing_m,
+            2 * p.stations.landing_tolerance_m,
+        )
         self._landable = np.zeros(self.belief.shape, dtype=bool)
         self._cramped = np.zeros(self.belief.shape, dtype=bool)
         self.phase = np.array([Phase.EXPLORE] * self.n, dtype=object)
@@ -421,19 +429,13 @@ class DeploymentEngine:
         b = self.belief
         c = self.params.coverage
         cells = b.cells_of(positions[airborne])
-        share_id = np.zeros(len(airborne), dtype=np.int64)
-        share_id[exploring] = np.arange(1, exploring.sum() + 1)
-        owner, lo = self._voronoi_owner(cells[exploring])
         return kernels.sense_and_pull(
             b.coverage,
             b.opaque,
             b.known_free,
-            owner,
-            int(lo[0]),
-            int(lo[1]),
             cells.astype(np.int64),
             np.ascontiguousarray(positions[airborne]),
-            share_id,
+            exploring,
             self._sense_offsets,
             self._sense_parents,
             b.origin[0],
@@ -460,21 +462,6 @@ class DeploymentEngine:
         if pulled.any():
             u[pulled] = self._traction(uavs[pulled], positions)
         return u
-
-    def _voronoi_owner(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Label grid (1-based explorer index of the nearest explorer) over the swarm's window.
-
-        Returns the labels and the window's padded-grid origin (iy, ix).
-        """
-        if len(cells) == 0:
-            return np.zeros((1, 1), dtype=np.int32), np.zeros(2, dtype=np.intp)
-        reach = self.sensing_stencil.reach + 1
-        lo = np.maximum(cells.min(axis=0) - reach, 0)
-        hi = np.minimum(cells.max(axis=0) + reach + 1, self.belief.shape)
-        stamp = np.zeros(tuple(hi - lo), dtype=np.int32)
-        stamp[cells[:, 0] - lo[0], cells[:, 1] - lo[1]] = np.arange(1, len(cells) + 1)
-        _, (ny, nx) = ndimage.distance_transform_edt(stamp == 0, return_indices=True)
-        return stamp[ny, nx], lo
 
     def _traction(self, uavs: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Along each UAV's own exploration path, else down the field to the nearest target."""

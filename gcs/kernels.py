@@ -27,8 +27,12 @@ def mark_scans(
     max_range: float,
     offsets: np.ndarray,
     join_m: float,
+    surface_changed: np.ndarray,
 ) -> int:
     """Mark known-free cells, occupied cells and surface samples from scans; count changes.
+
+    ``surface_changed`` (y0, x0, y1, x1), in grid cells, grows in place to bound every newly
+    marked surface sample.
 
     A cell is free when its centre is nearer than the range of its sector and of both
     neighbouring sectors (minus 5 cm). The hit of each sector marks its cell occupied, and
@@ -85,8 +89,13 @@ def mark_scans(
                 sy = ay + f * (by - ay)
                 fy = math.floor((sy - origin_y) / fine_res)
                 fx = math.floor((sx - origin_x) / fine_res)
-                if 0 <= fy < fh and 0 <= fx < fw:
+                if 0 <= fy < fh and 0 <= fx < fw and not surface[fy, fx]:
                     surface[fy, fx] = True
+                    gy, gx = fy // fine, fx // fine
+                    surface_changed[0] = min(surface_changed[0], gy)
+                    surface_changed[1] = min(surface_changed[1], gx)
+                    surface_changed[2] = max(surface_changed[2], gy + 1)
+                    surface_changed[3] = max(surface_changed[3], gx + 1)
     return changes
 
 
@@ -183,12 +192,9 @@ def sense_and_pull(
     gamma: np.ndarray,
     opaque: np.ndarray,
     known_free: np.ndarray,
-    owner: np.ndarray,
-    owner_lo_y: int,
-    owner_lo_x: int,
     cells: np.ndarray,
     positions: np.ndarray,
-    share_id: np.ndarray,
+    pulls: np.ndarray,
     offsets: np.ndarray,
     parents: np.ndarray,
     origin_x: float,
@@ -206,11 +212,33 @@ def sense_and_pull(
     The loop form of ``gcs.law.coverage_velocity`` and ``gcs.law.accumulate_coverage`` over a
     sensing stencil: a cell is visible when its centre is known free and the digital ray back
     to the UAV (``parents``, offsets sorted by distance) crosses no opaque cell. Velocities
-    read γ before this tick's accumulation. UAV a pulls only on cells whose ``owner`` (a
-    Voronoi label grid offset by ``owner_lo``) equals ``share_id[a]``; 0 means no velocity.
+    read γ before this tick's accumulation. Only UAVs with ``pulls`` get a velocity, each from
+    the cells of its footprint in its Voronoi cell among them: no other pulling UAV's cell is
+    nearer (a tie goes to the lower index).
     """
     n_uav, n_off = cells.shape[0], offsets.shape[0]
-    oh, ow = owner.shape
+    # Voronoi owner of every footprint cell among the pulling UAVs, over their bounding window.
+    lo_y, lo_x, hi_y, hi_x = gamma.shape[0], gamma.shape[1], 0, 0
+    for a in range(n_uav):
+        if pulls[a]:
+            lo_y, lo_x = min(lo_y, cells[a, 0]), min(lo_x, cells[a, 1])
+            hi_y, hi_x = max(hi_y, cells[a, 0] + 1), max(hi_x, cells[a, 1] + 1)
+    reach = 0
+    for s in range(n_off):
+        reach = max(reach, abs(offsets[s, 0]), abs(offsets[s, 1]))
+    lo_y, lo_x = lo_y - reach, lo_x - reach
+    nearest = np.full((max(hi_y + reach - lo_y, 0), max(hi_x + reach - lo_x, 0)), 2**62)
+    owner = np.full(nearest.shape, -1, dtype=np.int64)
+    for a in range(n_uav):
+        if not pulls[a]:
+            continue
+        for s in range(n_off):
+            oy = cells[a, 0] + offsets[s, 0] - lo_y
+            ox = cells[a, 1] + offsets[s, 1] - lo_x
+            d2 = offsets[s, 0] ** 2 + offsets[s, 1] ** 2
+            if d2 < nearest[oy, ox]:  # strict: a tie goes to the lower index
+                nearest[oy, ox] = d2
+                owner[oy, ox] = a
     r2 = radius * radius
     g_scale = peak / (r2 * r2)
     cell_area = resolution * resolution
@@ -241,10 +269,9 @@ def sense_and_pull(
                 added_idx[count] = iy * width + ix
                 added_val[count] = dt * g_scale * (d2 - r2) * (d2 - r2)
                 count += 1
-            if share_id[a] == 0:
+            if not pulls[a]:
                 continue
-            oy, ox = iy - owner_lo_y, ix - owner_lo_x
-            if oy < 0 or ox < 0 or oy >= oh or ox >= ow or owner[oy, ox] != share_id[a]:
+            if owner[iy - lo_y, ix - lo_x] != a:
                 continue
             x = c0 - gamma[iy, ix]
             if x <= 0.0:
@@ -262,34 +289,44 @@ def sense_and_pull(
 
 @njit(cache=True)
 def wall_distance_at_centres(
-    surface: np.ndarray, outside: np.ndarray, step: int, cell: int
+    surface: np.ndarray,
+    outside: np.ndarray,
+    step: int,
+    cell: int,
+    window: np.ndarray,
+    cap: int,
 ) -> np.ndarray:
-    """Chessboard distance, in ``step``-coarsened surface raster cells, from each grid cell's
-    centre to the nearest solid raster cell.
+    """Chessboard distance, in ``step``-coarsened surface raster cells and at most ``cap``, from
+    the centre of each grid cell of ``window`` (y0, x0, y1, x1) to the nearest solid raster cell.
 
     A coarse raster cell is solid when any of its step × step surface cells is, or its grid
     cell (``cell`` coarse cells a side) is ``outside``. Two raster passes of the 3 × 3
-    chessboard chamfer give the exact chessboard distance.
+    chessboard chamfer over the window grown by ``cap`` give the exact capped distance: a
+    nearest solid cell within ``cap`` lies inside the grown window, and so does the path to it.
     """
-    h = surface.shape[0] // step
-    w = surface.shape[1] // step
-    big = h + w
+    ny, nx = outside.shape
+    y0, x0, y1, x1 = window[0], window[1], window[2], window[3]
+    ry0 = max(y0 * cell - cap, 0)
+    rx0 = max(x0 * cell - cap, 0)
+    ry1 = min(y1 * cell + cap, ny * cell)
+    rx1 = min(x1 * cell + cap, nx * cell)
+    h, w = ry1 - ry0, rx1 - rx0
     d = np.empty((h, w), dtype=np.int32)
     for y in range(h):
+        gy = (ry0 + y) // cell
         for x in range(w):
-            solid = outside[y // cell, x // cell]
+            solid = outside[gy, (rx0 + x) // cell]
             if not solid:
-                for fy in range(y * step, y * step + step):
-                    for fx in range(x * step, x * step + step):
+                for fy in range((ry0 + y) * step, (ry0 + y + 1) * step):
+                    for fx in range((rx0 + x) * step, (rx0 + x + 1) * step):
                         if surface[fy, fx]:
                             solid = True
-            d[y, x] = 0 if solid else big
+            d[y, x] = 0 if solid else cap
     _chessboard_chamfer(d)
-    ny, nx = outside.shape
-    out = np.empty((ny, nx), dtype=np.int32)
-    for iy in range(ny):
-        for ix in range(nx):
-            out[iy, ix] = d[iy * cell + cell // 2, ix * cell + cell // 2]
+    out = np.empty((y1 - y0, x1 - x0), dtype=np.int32)
+    for iy in range(y1 - y0):
+        for ix in range(x1 - x0):
+            out[iy, ix] = d[(y0 + iy) * cell + cell // 2 - ry0, (x0 + ix) * cell + cell // 2 - rx0]
     return out
 
 

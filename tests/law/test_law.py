@@ -263,7 +263,11 @@ def test_repulsion_from_obstacle_points():
 
 
 def test_compiled_sensing_matches_the_array_equations():
-    """gcs.kernels.sense_and_pull is eq. 6 and eq. 10 of gcs.law, in loops."""
+    """gcs.kernels.sense_and_pull is eq. 6 and eq. 10 of gcs.law, in loops.
+
+    Three UAVs: two pulling ones with overlapping footprints, which split the footprint at
+    their Voronoi boundary, and one that only accumulates γ.
+    """
     from gcs import kernels
     from gcs.visibility import DiscStencil
 
@@ -273,20 +277,17 @@ def test_compiled_sensing_matches_the_array_equations():
     known_free = ~opaque
     gamma = rng.uniform(0, 50, shape)
     stencil = DiscStencil(R, res)
-    cells = np.array([[20, 20], [18, 23]])
-    positions = (cells[:, ::-1] + 0.5) * res + rng.uniform(-0.2, 0.2, (2, 2))
-    owner = np.ones(shape, dtype=np.int32)
+    cells = np.array([[20, 20], [18, 23], [21, 17]])
+    pulls = np.array([True, True, False])
+    positions = (cells[:, ::-1] + 0.5) * res + rng.uniform(-0.2, 0.2, (3, 2))
     gamma_after = gamma.copy()
     u = kernels.sense_and_pull(
         gamma_after,
         opaque,
         known_free,
-        owner,
-        0,
-        0,
         cells,
         positions,
-        np.array([1, 1]),
+        pulls,
         stencil.offsets.astype(np.int64),
         stencil.parent.astype(np.int64),
         0.0,
@@ -302,11 +303,20 @@ def test_compiled_sensing_matches_the_array_equations():
     flat = cells[:, 0:1] * shape[1] + cells[:, 1:2] + stencil.flat_offsets(shape[1])[None]
     through = stencil.visible(opaque, cells)
     visible = through[:, stencil.parent] & known_free.ravel()[flat]
-    centres = (np.stack(np.divmod(flat, shape[1]), -1)[..., ::-1] + 0.5) * res
-    fp = law.SensingFootprint(flat, visible, positions[:, None, :] - centres)
-    expected_u = law.coverage_velocity(gamma.ravel(), fp, PARAMS, 1.0, res * res)
+    cell_yx = np.stack(np.divmod(flat, shape[1]), -1)
+    centres = (cell_yx[..., ::-1] + 0.5) * res
+    offsets = positions[:, None, :] - centres
+    fp = law.SensingFootprint(flat, visible, offsets)
     expected_gamma = law.accumulate_coverage(gamma.ravel(), fp, PARAMS, 0.1).reshape(shape)
-    assert u == pytest.approx(expected_u, rel=1e-9)
+    # Voronoi shares between the pulling UAVs 0 and 1, by cell distance; ties to UAV 0.
+    d0 = ((cell_yx - cells[0]) ** 2).sum(-1)
+    d1 = ((cell_yx - cells[1]) ** 2).sum(-1)
+    share = np.stack([(d0 <= d1)[0], (d1 < d0)[1], np.zeros_like(d0[2], bool)])
+    assert share[0].any() and (~share[0]).any()  # the footprints do overlap
+    shared = law.SensingFootprint(flat, visible & share, offsets)
+    expected_u = law.coverage_velocity(gamma.ravel(), shared, PARAMS, 1.0, res * res)
+    assert u[:2] == pytest.approx(expected_u[:2], rel=1e-9)
+    assert np.all(u[2] == 0.0)
     assert gamma_after == pytest.approx(expected_gamma, rel=1e-12)
 
 

@@ -205,3 +205,29 @@ def test_unknown_scan_sectors_teach_nothing():
     assert not np.any(far & (bearing > 55) & (bearing < 140))  # sectors 11..28 stay unknown
     points, valid = law.nearest_obstacle_points(spot, ranges, 8.0)
     assert np.all(np.isfinite(points[valid]))
+
+
+def test_wall_distance_kept_up_to_date_matches_ground_truth():
+    """Updated scan by scan, wall distance equals one computed from all scans at once.
+
+    It is a chessboard distance on a 0.1 m raster, capped: between the true distance to walls
+    and pillar over √2 and the true distance, within a raster cell."""
+    world, mission = load_scenario("small")
+    cap = 1.65
+    spots = np.array([[3.0, 3.0], [10.0, 4.0], [16.0, 10.0], [10.0, 16.0], [4.0, 12.0]])
+    stepwise = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72, cap)
+    for spot in spots:
+        stepwise.integrate_scans(spot[None], world.scan(spot[None]))
+        stepwise.wall_distance()
+    at_once = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72, cap)
+    at_once.integrate_scans(spots, world.scan(spots))
+    assert np.array_equal(stepwise.wall_distance(), at_once.wall_distance())
+    ours = at_once.wall_distance()
+    assert ours.max() == pytest.approx(cap, abs=0.1)
+    centres = at_once.centres()
+    near_spot = np.hypot(*(centres[..., None, :] - spots).transpose(3, 0, 1, 2)).min(-1) < 4.0
+    checked = at_once.known_free & near_spot  # walls this close were all scanned
+    truth = np.minimum(world.clearance(centres[checked]), cap)
+    assert checked.sum() > 200
+    assert np.all(ours[checked] <= truth + 0.1 + 1e-9)
+    assert np.all(ours[checked] >= truth / np.sqrt(2) - 0.1 - 1e-9)
