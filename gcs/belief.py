@@ -231,6 +231,11 @@ class BeliefMap:
             # Chessboard distance (fine cells) to solid: a safe step for marching sight lines.
             self._solid = (self.version, solid, kernels.chessboard_distance(solid))
 
+    def sight_clearance(self) -> np.ndarray:
+        """Chessboard distance (fine cells) to the solid raster of the sight snapshot."""
+        self.solid()
+        return self._solid[2]
+
     def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """True where the segment a→b (M, 2 each) crosses no solid cell of the fine raster.
 
@@ -239,9 +244,10 @@ class BeliefMap:
         """
         a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
         b = np.ascontiguousarray(np.broadcast_to(np.asarray(b, float).reshape(-1, 2), a.shape))
-        self.solid()
         fine_res = self.resolution / self.fine
-        return kernels.sight_lines(self._solid[2], self.origin[0], self.origin[1], fine_res, a, b)
+        return kernels.sight_lines(
+            self.sight_clearance(), self.origin[0], self.origin[1], fine_res, a, b
+        )
 
     def coverable(self) -> np.ndarray:
         """Known-free cells whose centre is outside the solid raster: sight can reach them."""

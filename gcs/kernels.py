@@ -100,6 +100,39 @@ def mark_scans(
 
 
 @njit(cache=True)
+def _segment_clear(
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    ax: float,
+    ay: float,
+    bx: float,
+    by: float,
+) -> bool:
+    """Sphere-trace a→b on a chessboard clearance raster: True where no solid cell is crossed.
+
+    The chessboard distance to the nearest solid cell (in cells) minus one is a stride that
+    cannot step over a solid cell; the stride never falls below half a cell.
+    """
+    h, w = clearance.shape
+    dx, dy = bx - ax, by - ay
+    length = math.hypot(dx, dy)
+    if length == 0.0:
+        return True
+    ux, uy = dx / length, dy / length
+    t = 0.0
+    while t < length:
+        ix = min(max(int((ax + t * ux - origin_x) / fine_res), 0), w - 1)
+        iy = min(max(int((ay + t * uy - origin_y) / fine_res), 0), h - 1)
+        room = clearance[iy, ix]
+        if room == 0:
+            return False
+        t += max(room - 1, 0.5) * fine_res
+    return True
+
+
+@njit(cache=True)
 def sight_lines(
     clearance: np.ndarray,
     origin_x: float,
@@ -108,32 +141,100 @@ def sight_lines(
     a: np.ndarray,
     b: np.ndarray,
 ) -> np.ndarray:
-    """Sphere-trace each segment a→b on a chessboard clearance raster; True where clear.
-
-    The chessboard distance to the nearest solid cell (in cells) minus one is a stride that
-    cannot step over a solid cell; the stride never falls below half a cell.
-    """
-    h, w = clearance.shape
+    """True where the segment a[m]→b[m] is clear (``_segment_clear``)."""
     out = np.ones(a.shape[0], dtype=np.bool_)
     for m in range(a.shape[0]):
-        dx = b[m, 0] - a[m, 0]
-        dy = b[m, 1] - a[m, 1]
-        length = math.hypot(dx, dy)
-        if length == 0.0:
-            continue
-        ux, uy = dx / length, dy / length
-        t = 0.0
-        while t < length:
-            x = a[m, 0] + t * ux
-            y = a[m, 1] + t * uy
-            ix = min(max(int((x - origin_x) / fine_res), 0), w - 1)
-            iy = min(max(int((y - origin_y) / fine_res), 0), h - 1)
-            room = clearance[iy, ix]
-            if room == 0:
-                out[m] = False
-                break
-            t += max(room - 1, 0.5) * fine_res
+        out[m] = _segment_clear(
+            clearance, origin_x, origin_y, fine_res, a[m, 0], a[m, 1], b[m, 0], b[m, 1]
+        )
     return out
+
+
+@njit(cache=True)
+def exact_gains(
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    resolution: float,
+    demand: np.ndarray,
+    cells: np.ndarray,
+    positions: np.ndarray,
+    offsets: np.ndarray,
+    radius: float,
+) -> np.ndarray:
+    """Demand cells each position would see: within ``radius`` of it and a clear segment.
+
+    ``cells`` (B, 2) are the positions' cells, ``offsets`` (S, 2) the stencil, ``demand``
+    the padded (H, W) grid; cells off the grid are skipped.
+    """
+    h, w = demand.shape
+    gains = np.zeros(positions.shape[0], dtype=np.int64)
+    r2 = radius * radius
+    for m in range(positions.shape[0]):
+        px, py = positions[m, 0], positions[m, 1]
+        for s in range(offsets.shape[0]):
+            iy = cells[m, 0] + offsets[s, 0]
+            ix = cells[m, 1] + offsets[s, 1]
+            if iy < 0 or ix < 0 or iy >= h or ix >= w or demand[iy, ix] == 0:
+                continue
+            ex = origin_x + (ix + 0.5) * resolution
+            ey = origin_y + (iy + 0.5) * resolution
+            if (ex - px) ** 2 + (ey - py) ** 2 > r2:
+                continue
+            if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
+                gains[m] += 1
+    return gains
+
+
+@njit(cache=True)
+def stencil_views(
+    opaque: np.ndarray,
+    known_free: np.ndarray,
+    demand: np.ndarray,
+    cells: np.ndarray,
+    positions: np.ndarray,
+    offsets: np.ndarray,
+    parents: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    resolution: float,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cells seen along the stencil's digital rays, and how many of them are in demand.
+
+    A cell is seen when it is known free, within ``radius`` of the position, and the ray
+    back to the viewpoint (``parents``) crosses no opaque cell before it. Cells must lie a
+    stencil inside the padded grid. Returns the flat indices seen, concatenated, the start of
+    each position's run (B + 1,), and the demand cells seen (B,).
+    """
+    n, n_off = cells.shape[0], offsets.shape[0]
+    width = opaque.shape[1]
+    r2 = radius * radius
+    flat_seen = np.empty(n * n_off, dtype=np.int64)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    gains = np.zeros(n, dtype=np.int64)
+    through = np.zeros(n_off, dtype=np.bool_)
+    count = 0
+    for m in range(n):
+        px, py = positions[m, 0], positions[m, 1]
+        for s in range(n_off):
+            iy = cells[m, 0] + offsets[s, 0]
+            ix = cells[m, 1] + offsets[s, 1]
+            parent_clear = True if s == 0 else through[parents[s]]
+            through[s] = True if s == 0 else (parent_clear and not opaque[iy, ix])
+            if not (parent_clear and known_free[iy, ix]):
+                continue
+            dx = origin_x + (ix + 0.5) * resolution - px
+            dy = origin_y + (iy + 0.5) * resolution - py
+            if dx * dx + dy * dy > r2:
+                continue
+            flat_seen[count] = iy * width + ix
+            count += 1
+            if demand[iy, ix] > 0:
+                gains[m] += 1
+        starts[m + 1] = count
+    return flat_seen[:count], starts, gains
 
 
 @njit(cache=True)

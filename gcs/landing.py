@@ -34,6 +34,7 @@ from enum import Enum
 import numpy as np
 from scipy import ndimage
 
+from . import kernels
 from .belief import BeliefMap
 from .visibility import DiscStencil
 
@@ -90,6 +91,8 @@ class StationPlanner:
         self._numbers = itertools.count()
         self._counts: dict[tuple, np.ndarray] = {}
         self._offset_m = self.stencil.offsets[:, ::-1] * belief.resolution  # (S, 2) as (x, y)
+        self._offsets = self.stencil.offsets.astype(np.int64)
+        self._parents = self.stencil.parent.astype(np.int64)
 
     # ----- what a station sees ---------------------------------------------------------------
     def _stencil_cells(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -101,20 +104,22 @@ class StationPlanner:
         centres = b.cell_centres(cells)[:, None, :] + self._offset_m[None]
         return flat, centres
 
-    def views(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Approximate views (B, S): one digital ray per cell through the coarse map.
+    def views(
+        self, positions: np.ndarray, demand: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """Approximate views: one digital ray per cell through the coarse map.
 
-        Fast enough for every candidate at once; used to rank candidates, never to decide
-        cover or support.
+        Returns the flat padded cells each position sees, and how many of them are in
+        ``demand``. Fast enough for every candidate at once; used to rank candidates, never to
+        decide cover or support.
         """
         b = self.belief
-        positions = np.asarray(positions, dtype=float).reshape(-1, 2)
-        flat, centres = self._stencil_cells(positions)
-        through = self.stencil.visible(b.opaque, b.cells_of(positions))
-        seen = through[:, self.stencil.parent] & b.known_free.ravel()[flat]
-        seen[:, 0] = b.known_free.ravel()[flat[:, 0]]
-        in_range = np.hypot(*(centres - positions[:, None, :]).transpose(2, 0, 1)) <= self.radius
-        return flat, seen & in_range
+        positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        seen, starts, gains = kernels.stencil_views(
+            b.opaque, b.known_free, demand, b.cells_of(positions), positions,
+            self._offsets, self._parents, b.origin[0], b.origin[1], b.resolution, self.radius,
+        )  # fmt: skip
+        return np.split(seen, starts[1:-1]), gains
 
     def station_views(self, positions: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact views of stations: (cells seen, cells supported) as flat padded indices."""
@@ -140,28 +145,14 @@ class StationPlanner:
         return out
 
     def exact_gains(self, positions: np.ndarray, demand: np.ndarray) -> np.ndarray:
-        """Demand cells (B,) that stations at ``positions`` (B, 2) would each see exactly.
-
-        Every (station, demand cell within r) pair is one sight line, all in one batch.
-        """
+        """Demand cells (B,) that stations at ``positions`` (B, 2) would each see exactly:
+        one sight line per (station, demand cell within r) pair."""
         b = self.belief
-        positions = np.asarray(positions, dtype=float).reshape(-1, 2)
-        gains = np.zeros(len(positions), dtype=np.int64)
-        flat_demand = demand.ravel()
-        offsets = self.stencil.flat_offsets(b.shape[1])
-        for lo in range(0, len(positions), 256):  # bounded memory for the (B, S) stencils
-            chunk = positions[lo : lo + 256]
-            cells = b.cells_of(chunk)
-            flat = (cells[:, 0] * b.shape[1] + cells[:, 1])[:, None] + offsets[None]
-            # Demand is sparse late in a plan: distances and sight lines only where it is.
-            owner, idx = np.nonzero(flat_demand[flat] > 0)
-            ends = b.cell_centres(cells)[owner] + self._offset_m[idx]
-            near = np.hypot(*(ends - chunk[owner]).T) <= self.radius
-            owner, ends = owner[near], ends[near]
-            if owner.size:
-                clear = b.line_of_sight(chunk[owner], ends)
-                gains[lo : lo + 256] = np.bincount(owner[clear], minlength=len(chunk))
-        return gains
+        positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        return kernels.exact_gains(
+            b.sight_clearance(), b.origin[0], b.origin[1], b.resolution / b.fine,
+            b.resolution, demand, b.cells_of(positions), positions, self._offsets, self.radius,
+        )  # fmt: skip
 
     # ----- bookkeeping -----------------------------------------------------------------------
     def count(self, statuses: tuple[SiteStatus, ...], core: bool = False) -> np.ndarray:
@@ -270,7 +261,7 @@ class StationPlanner:
             gap = ndimage.distance_transform_edt(demand == 0) * self.belief.resolution
             near = where & (gap <= self.radius)
             pool = _CandidatePool(self)
-            yield from pool.add(self._lattice(near, crowded, step), flat_demand)
+            yield from pool.add(self._lattice(near, crowded, step), demand)
             while len(new) < max_sites and flat_demand.any():
                 choice = self._pick(pool, demand, flat_support)
                 if choice is None:
@@ -284,7 +275,7 @@ class StationPlanner:
                 flat_demand[site.flat[count.ravel()[site.flat] >= REQUIRED_VIEWS]] = 0
                 pool.drop_near(site.position, spacing)
                 self._stamp_spacing(crowded, site.position, spacing)
-                yield from pool.add(self._lattice(near, crowded, step), flat_demand)
+                yield from pool.add(self._lattice(near, crowded, step), demand)
                 yield
             if len(new) >= max_sites or not flat_demand.any():
                 break
@@ -322,7 +313,7 @@ class _CandidatePool:
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
         self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
 
-    def add(self, cells: np.ndarray, flat_demand: np.ndarray) -> Generator[None, None, None]:
+    def add(self, cells: np.ndarray, demand: np.ndarray) -> Generator[None, None, None]:
         """Rank the new ``cells`` by their stencil gain, yielding after each batch."""
         keys = cells[:, 0] * self.width + cells[:, 1]
         fresh = np.array(
@@ -335,11 +326,11 @@ class _CandidatePool:
             if lo:
                 yield
             batch = slice(lo, lo + VIEW_BATCH)
-            flat, seen = self.planner.views(self.planner.belief.cell_centres(cells[batch]))
-            gains = (seen & (flat_demand[flat] > 0)).sum(axis=1)
-            for key, f, m, g in zip(keys[batch].tolist(), flat, seen, gains, strict=True):
-                self.flat[key] = f[m]
-                heapq.heappush(self.heap, (-float(g), key))
+            centres = self.planner.belief.cell_centres(cells[batch])
+            seen, gains = self.planner.views(centres, demand)
+            for key, cells_seen, gain in zip(keys[batch].tolist(), seen, gains, strict=True):
+                self.flat[key] = cells_seen
+                heapq.heappush(self.heap, (-float(gain), key))
 
     def centre(self, key: int) -> np.ndarray:
         return self.planner.belief.cell_centres(np.array([key // self.width, key % self.width]))

@@ -231,3 +231,37 @@ def test_wall_distance_kept_up_to_date_matches_ground_truth():
     assert checked.sum() > 200
     assert np.all(ours[checked] <= truth + 0.1 + 1e-9)
     assert np.all(ours[checked] >= truth / np.sqrt(2) - 0.1 - 1e-9)
+
+
+def test_planner_views_and_exact_gains_are_their_array_forms(explored_small):
+    """The planner's compiled stencil views and exact gains, against the array equations:
+    one digital ray per stencil cell (DiscStencil.visible), and one sight line per demand cell."""
+    from gcs.landing import StationPlanner
+
+    world, belief = explored_small
+    planner = StationPlanner(belief, 6.0, 2.0, 1.0, 0.6)
+    rng = np.random.default_rng(8)
+    positions = rng.uniform(0.5, 19.5, (60, 2))
+    positions = positions[world.clearance(positions) > 0.3]
+    demand = (belief.known_free & (rng.random(belief.shape) < 0.6)).astype(np.int8)
+    seen, gains = planner.views(positions, demand)
+
+    stencil = planner.stencil
+    cells = belief.cells_of(positions)
+    flat = cells[:, 0:1] * belief.shape[1] + cells[:, 1:2] + stencil.flat_offsets(belief.shape[1])
+    through = stencil.visible(belief.opaque, cells)
+    expect_seen = through[:, stencil.parent] & belief.known_free.ravel()[flat]
+    expect_seen[:, 0] = belief.known_free.ravel()[flat[:, 0]]
+    centres = belief.cell_centres(np.stack(np.divmod(flat, belief.shape[1]), -1))
+    distance = np.hypot(*(centres - positions[:, None, :]).transpose(2, 0, 1))
+    expect_seen &= distance <= 6.0
+    for k in range(len(positions)):
+        assert np.array_equal(seen[k], flat[k][expect_seen[k]])
+    assert np.array_equal(gains, (expect_seen & (demand.ravel()[flat] > 0)).sum(axis=1))
+
+    wanted = (demand.ravel()[flat] > 0) & (distance <= 6.0)
+    owner, idx = np.nonzero(wanted)
+    clear = belief.line_of_sight(positions[owner], centres[owner, idx])
+    expect_gains = np.bincount(owner[clear], minlength=len(positions))
+    assert np.array_equal(planner.exact_gains(positions, demand), expect_gains)
+    assert expect_gains.min() < expect_gains.max()  # the pillar hides cells from some
