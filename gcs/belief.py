@@ -360,16 +360,16 @@ class PathGraph:
             zip(owner_sorted[firsts].tolist(), target_nodes[order][firsts].tolist(), strict=True)
         )
         w = self.shape[1]
-        for k in np.nonzero(valid)[0]:
-            node = best_of.get(int(start[k]))
-            if node is None:
-                continue
-            chain = [node]
-            while pred[chain[-1]] >= 0:
-                chain.append(int(pred[chain[-1]]))
-            flat = self.cells[np.array(chain[::-1])]
-            paths[k] = np.stack([flat // w, flat % w], axis=1)
-            dist_out[k] = dist[node]
+        served = np.array([k for k in np.nonzero(valid)[0] if int(start[k]) in best_of])
+        if served.size == 0:
+            return dist_out, paths
+        ends = np.array([best_of[int(start[k])] for k in served], dtype=np.int64)
+        chains, bounds = kernels.trace_back(pred.astype(np.int64), ends)
+        flat = self.cells[chains]
+        cells = np.stack([flat // w, flat % w], axis=1)
+        for k, lo, hi in zip(served.tolist(), bounds[:-1], bounds[1:], strict=True):
+            paths[k] = cells[lo:hi]
+        dist_out[served] = dist[ends]
         return dist_out, paths
 
 

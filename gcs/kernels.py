@@ -473,3 +473,28 @@ def _chessboard_chamfer(d: np.ndarray) -> None:
                     if 0 <= x + dx < w and d[y + 1, x + dx] + 1 < best:
                         best = d[y + 1, x + dx] + 1
             d[y, x] = best
+
+
+@njit(cache=True)
+def trace_back(predecessors: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest-path trees' paths to ``ends``, each from its root (predecessor < 0) to its end.
+
+    Returns the nodes of every path concatenated, and where each starts (len(ends) + 1,).
+    """
+    bounds = np.zeros(ends.shape[0] + 1, dtype=np.int64)
+    for k in range(ends.shape[0]):
+        length, node = 1, ends[k]
+        while predecessors[node] >= 0:
+            node = predecessors[node]
+            length += 1
+        bounds[k + 1] = bounds[k] + length
+    nodes = np.empty(bounds[-1], dtype=np.int64)
+    for k in range(ends.shape[0]):
+        node = ends[k]
+        at = bounds[k + 1] - 1
+        nodes[at] = node
+        while predecessors[node] >= 0:
+            node = predecessors[node]
+            at -= 1
+            nodes[at] = node
+    return nodes, bounds

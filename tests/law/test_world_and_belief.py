@@ -265,3 +265,26 @@ def test_planner_views_and_exact_gains_are_their_array_forms(explored_small):
     expect_gains = np.bincount(owner[clear], minlength=len(positions))
     assert np.array_equal(planner.exact_gains(positions, demand), expect_gains)
     assert expect_gains.min() < expect_gains.max()  # the pillar hides cells from some
+
+
+def test_path_graph_allocates_each_origin_its_nearest_target_along_a_shortest_path():
+    from gcs.belief import PathGraph
+
+    passable = np.ones((20, 30), dtype=bool)
+    passable[0:15, 14] = False  # a wall with a gap at the bottom
+    graph = PathGraph(passable, 0.5)
+    targets = np.zeros_like(passable)
+    targets[2, 28] = targets[2, 2] = targets[18, 20] = True
+    origins = np.array([[2, 5], [2, 25], [10, 13]])
+    dist, paths = graph.allocate(origins, targets)
+    ends = [tuple(p[-1]) for p in paths]
+    assert ends == [(2, 2), (2, 28), (18, 20)]  # the third is nearest to that one, round the wall
+    for origin, path, d in zip(origins, paths, dist, strict=True):
+        assert tuple(path[0]) == tuple(origin)
+        steps = np.diff(path, axis=0)
+        assert np.all(np.abs(steps).max(axis=1) == 1)  # 8-connected, no jumps
+        assert passable[path[:, 0], path[:, 1]].all()
+        assert np.hypot(*steps.T).sum() * 0.5 == pytest.approx(d)
+        field = graph.distance(np.eye(1, passable.size, path[-1, 0] * 30 + path[-1, 1], bool)
+                               .reshape(passable.shape))  # fmt: skip
+        assert field[origin[0], origin[1]] == pytest.approx(d)  # and it is a shortest one
