@@ -97,7 +97,8 @@ class BeliefMap:
         p = np.asarray(points, dtype=float).reshape(-1, 2)
         # Called thousands of times a run on a few points: one array op per step.
         cells = np.floor((p[:, ::-1] - self._origin_yx) / self.resolution).astype(np.intp)
-        return np.clip(cells, 0, self._last_cell, out=cells)
+        np.maximum(cells, 0, out=cells)  # two ufuncs: np.clip's dispatch costs more than both
+        return np.minimum(cells, self._last_cell, out=cells)
 
     def cell_centres(self, cells: np.ndarray) -> np.ndarray:
         return np.stack(

@@ -563,7 +563,10 @@ class DeploymentEngine:
         first_planned = min(
             (s.index for s in self.planner.sites if s.status is SiteStatus.PLANNED), default=0
         )
-        for uav, at_goal, still, old in zip(idx, near, slow, stale, strict=True):
+        acting = near | stale  # the others fly on as they are
+        idx, near, slow, stale = idx[acting], near[acting], slow[acting], stale[acting]
+        goal_cells = self.belief.cells_of(self.goal[idx])  # a waiting UAV's goal is its site
+        for uav, at_goal, still, old, cell in zip(idx, near, slow, stale, goal_cells, strict=True):
             phase = self.phase[uav]
             if phase is Phase.RETURN:
                 # Spares hover at home until the cover is met: a site given up needs a UAV.
@@ -575,7 +578,6 @@ class DeploymentEngine:
                 self._enter(uav, Phase.WAIT)
             if self.phase[uav] is Phase.WAIT and at_goal and still:
                 committed = self.planner.count((SiteStatus.COMMITTED, SiteStatus.REGISTERED))
-                cell = self.belief.cells_of(site.position)[0]
                 if committed[cell[0], cell[1]] >= site.support_needed:
                     self.planner.place(site, positions[uav], SiteStatus.COMMITTED)
                     self._land(t, uav, commands, site=site.index)
