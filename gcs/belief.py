@@ -76,12 +76,13 @@ class BeliefMap:
         self.fine = FINE_FACTOR
         self.surface = np.zeros((self.shape[0] * FINE_FACTOR, self.shape[1] * FINE_FACTOR), bool)
         self.version = 0  # bumped whenever free/occupied change
-        # Wall distance is kept up to date where the surface changed, within the cap of it.
+        # Wall distance (in raster cells, capped), kept up to date as surfaces are marked.
         self._wall_step = 2  # fine cells per wall-distance raster cell
         self._wall_cell = FINE_FACTOR // self._wall_step  # wall-distance raster cells per cell
         self._wall_cap = math.ceil(wall_distance_cap_m * self._wall_cell / grid.resolution)
-        self._wall_cells = np.zeros(self.shape, dtype=np.int32)
-        self._surface_changed = np.array([0, 0, *self.shape], dtype=np.int64)  # all, at first
+        self._wall_cells = kernels.wall_distance_at_centres(
+            self.surface, ~self.inside, self._wall_step, self._wall_cell, self._wall_cap
+        )  # the outline's, to begin with; scans bring walls closer (mark_scans)
         self._solid: tuple[int, np.ndarray, np.ndarray] | None = None  # per map version
 
     # ----- geometry --------------------------------------------------------------------------
@@ -141,24 +142,9 @@ class BeliefMap:
         capped at ``wall_distance_cap_m``.
 
         From the fine surface raster (at 2 fine cells), not from occupied cells: a 1.4 m door
-        is 0.7 m from each jamb, which whole cells would round away. Only cells within the cap
-        of a surface sample marked since the last call are computed again.
+        is 0.7 m from each jamb, which whole cells would round away. Kept up to date as scans
+        mark surfaces.
         """
-        y0, x0, y1, x1 = self._surface_changed
-        if y0 < y1 and x0 < x1:
-            reach = math.ceil(self._wall_cap / self._wall_cell) + 1
-            window = np.array(
-                [max(y0 - reach, 0), max(x0 - reach, 0),
-                 min(y1 + reach, self.shape[0]), min(x1 + reach, self.shape[1])],
-                dtype=np.int64,
-            )  # fmt: skip
-            self._wall_cells[window[0] : window[2], window[1] : window[3]] = (
-                kernels.wall_distance_at_centres(
-                    self.surface, ~self.inside, self._wall_step, self._wall_cell, window,
-                    self._wall_cap,
-                )
-            )  # fmt: skip
-            self._surface_changed[:] = (self.shape[0], self.shape[1], 0, 0)  # nothing
         return self._wall_cells * (self.resolution / self._wall_cell)
 
     def frontier(self, traversable: np.ndarray) -> np.ndarray:
@@ -199,7 +185,10 @@ class BeliefMap:
             self.max_range,
             self.scan_stencil.offsets.astype(np.int64),
             SURFACE_JOIN_M,
-            self._surface_changed,
+            self._wall_cells,
+            self._wall_step,
+            self._wall_cell,
+            self._wall_cap,
         )
         self.note_scan_positions(positions)
         if changes:

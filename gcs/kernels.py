@@ -27,12 +27,15 @@ def mark_scans(
     max_range: float,
     offsets: np.ndarray,
     join_m: float,
-    surface_changed: np.ndarray,
+    wall_cells: np.ndarray,
+    wall_step: int,
+    wall_cell: int,
+    wall_cap: int,
 ) -> int:
     """Mark known-free cells, occupied cells and surface samples from scans; count changes.
 
-    ``surface_changed`` (y0, x0, y1, x1), in grid cells, grows in place to bound every newly
-    marked surface sample.
+    ``wall_cells`` (``wall_distance_at_centres``) is kept up to date in place: a new surface
+    sample can only bring the cell centres within ``wall_cap`` of it closer to a surface.
 
     A cell is free when its centre is nearer than the range of its sector and of both
     neighbouring sectors (minus 5 cm). The hit of each sector marks its cell occupied, and
@@ -91,11 +94,9 @@ def mark_scans(
                 fx = math.floor((sx - origin_x) / fine_res)
                 if 0 <= fy < fh and 0 <= fx < fw and not surface[fy, fx]:
                     surface[fy, fx] = True
-                    gy, gx = fy // fine, fx // fine
-                    surface_changed[0] = min(surface_changed[0], gy)
-                    surface_changed[1] = min(surface_changed[1], gx)
-                    surface_changed[2] = max(surface_changed[2], gy + 1)
-                    surface_changed[3] = max(surface_changed[3], gx + 1)
+                    _bring_walls_closer(
+                        wall_cells, fy // wall_step, fx // wall_step, wall_cell, wall_cap
+                    )
     return changes
 
 
@@ -390,45 +391,51 @@ def sense_and_pull(
 
 @njit(cache=True)
 def wall_distance_at_centres(
-    surface: np.ndarray,
-    outside: np.ndarray,
-    step: int,
-    cell: int,
-    window: np.ndarray,
-    cap: int,
+    surface: np.ndarray, outside: np.ndarray, step: int, cell: int, cap: int
 ) -> np.ndarray:
     """Chessboard distance, in ``step``-coarsened surface raster cells and at most ``cap``, from
-    the centre of each grid cell of ``window`` (y0, x0, y1, x1) to the nearest solid raster cell.
+    each grid cell's centre to the nearest solid raster cell.
 
     A coarse raster cell is solid when any of its step × step surface cells is, or its grid
     cell (``cell`` coarse cells a side) is ``outside``. Two raster passes of the 3 × 3
-    chessboard chamfer over the window grown by ``cap`` give the exact capped distance: a
-    nearest solid cell within ``cap`` lies inside the grown window, and so does the path to it.
+    chessboard chamfer give the exact (L∞) distance.
     """
     ny, nx = outside.shape
-    y0, x0, y1, x1 = window[0], window[1], window[2], window[3]
-    ry0 = max(y0 * cell - cap, 0)
-    rx0 = max(x0 * cell - cap, 0)
-    ry1 = min(y1 * cell + cap, ny * cell)
-    rx1 = min(x1 * cell + cap, nx * cell)
-    h, w = ry1 - ry0, rx1 - rx0
+    h, w = ny * cell, nx * cell
     d = np.empty((h, w), dtype=np.int32)
     for y in range(h):
-        gy = (ry0 + y) // cell
         for x in range(w):
-            solid = outside[gy, (rx0 + x) // cell]
+            solid = outside[y // cell, x // cell]
             if not solid:
-                for fy in range((ry0 + y) * step, (ry0 + y + 1) * step):
-                    for fx in range((rx0 + x) * step, (rx0 + x + 1) * step):
+                for fy in range(y * step, (y + 1) * step):
+                    for fx in range(x * step, (x + 1) * step):
                         if surface[fy, fx]:
                             solid = True
             d[y, x] = 0 if solid else cap
     _chessboard_chamfer(d)
-    out = np.empty((y1 - y0, x1 - x0), dtype=np.int32)
-    for iy in range(y1 - y0):
-        for ix in range(x1 - x0):
-            out[iy, ix] = d[(y0 + iy) * cell + cell // 2 - ry0, (x0 + ix) * cell + cell // 2 - rx0]
+    out = np.empty((ny, nx), dtype=np.int32)
+    for iy in range(ny):
+        for ix in range(nx):
+            out[iy, ix] = d[iy * cell + cell // 2, ix * cell + cell // 2]
     return out
+
+
+@njit(cache=True)
+def _bring_walls_closer(wall_cells: np.ndarray, ry: int, rx: int, cell: int, cap: int) -> None:
+    """Lower the wall distance of the cell centres within ``cap`` of solid raster cell (ry, rx).
+
+    Chessboard distance to a set is the least L∞ distance to its members, so a new member
+    changes it exactly this way.
+    """
+    ny, nx = wall_cells.shape
+    for iy in range(max((ry - cap) // cell, 0), min((ry + cap) // cell + 1, ny)):
+        dy = abs(iy * cell + cell // 2 - ry)
+        if dy >= cap:
+            continue
+        for ix in range(max((rx - cap) // cell, 0), min((rx + cap) // cell + 1, nx)):
+            d = max(dy, abs(ix * cell + cell // 2 - rx))
+            if d < wall_cells[iy, ix]:
+                wall_cells[iy, ix] = d
 
 
 @njit(cache=True)

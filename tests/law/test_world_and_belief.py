@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
+from gcs import kernels
 from gcs.belief import BeliefMap
 from gcs.scenario import load_scenario
 from gcs.visibility import DiscStencil
@@ -208,7 +209,7 @@ def test_unknown_scan_sectors_teach_nothing():
 
 
 def test_wall_distance_kept_up_to_date_matches_ground_truth():
-    """Updated scan by scan, wall distance equals one computed from all scans at once.
+    """Kept up to date as scans mark surfaces, wall distance is the one computed afresh.
 
     It is a chessboard distance on a 0.1 m raster, capped: between the true distance to walls
     and pillar over √2 and the true distance, within a raster cell."""
@@ -222,6 +223,10 @@ def test_wall_distance_kept_up_to_date_matches_ground_truth():
     at_once = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72, cap)
     at_once.integrate_scans(spots, world.scan(spots))
     assert np.array_equal(stepwise.wall_distance(), at_once.wall_distance())
+    from_scratch = kernels.wall_distance_at_centres(
+        at_once.surface, ~at_once.inside, 2, 5, at_once._wall_cap
+    )
+    assert np.array_equal(at_once.wall_distance(), from_scratch * 0.1)
     ours = at_once.wall_distance()
     assert ours.max() == pytest.approx(cap, abs=0.1)
     centres = at_once.centres()
