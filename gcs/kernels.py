@@ -189,6 +189,64 @@ def exact_gains(
 
 
 @njit(cache=True)
+def station_views(
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    resolution: float,
+    known_free: np.ndarray,
+    cells: np.ndarray,
+    positions: np.ndarray,
+    offsets: np.ndarray,
+    radius: float,
+    core_radius: float,
+    shift: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Known-free stencil cells each position sees (within ``radius``, a clear segment), and
+    those it supports (within ``core_radius``, and still clear with both ends moved ``shift``
+    to either side). Returns both as flat indices concatenated, each with its run starts.
+    """
+    n, n_off = positions.shape[0], offsets.shape[0]
+    width = known_free.shape[1]
+    seen = np.empty(n * n_off, dtype=np.int64)
+    core = np.empty(n * n_off, dtype=np.int64)
+    seen_starts = np.zeros(n + 1, dtype=np.int64)
+    core_starts = np.zeros(n + 1, dtype=np.int64)
+    n_seen = n_core = 0
+    for m in range(n):
+        px, py = positions[m, 0], positions[m, 1]
+        for s in range(n_off):
+            iy = cells[m, 0] + offsets[s, 0]
+            ix = cells[m, 1] + offsets[s, 1]
+            if not known_free[iy, ix]:
+                continue
+            ex = origin_x + (ix + 0.5) * resolution
+            ey = origin_y + (iy + 0.5) * resolution
+            dist = math.hypot(ex - px, ey - py)
+            if dist > radius:
+                continue
+            if not _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
+                continue
+            seen[n_seen] = iy * width + ix
+            n_seen += 1
+            if dist > core_radius:
+                continue
+            d = max(dist, 1e-9)
+            sx, sy = -(ey - py) / d * shift, (ex - px) / d * shift  # sideways
+            if _segment_clear(
+                clearance, origin_x, origin_y, fine_res, px + sx, py + sy, ex + sx, ey + sy
+            ) and _segment_clear(
+                clearance, origin_x, origin_y, fine_res, px - sx, py - sy, ex - sx, ey - sy
+            ):
+                core[n_core] = iy * width + ix
+                n_core += 1
+        seen_starts[m + 1] = n_seen
+        core_starts[m + 1] = n_core
+    return seen[:n_seen], seen_starts, core[:n_core], core_starts
+
+
+@njit(cache=True)
 def stencil_views(
     opaque: np.ndarray,
     known_free: np.ndarray,

@@ -124,25 +124,15 @@ class StationPlanner:
     def station_views(self, positions: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact views of stations: (cells seen, cells supported) as flat padded indices."""
         b = self.belief
-        positions = np.asarray(positions, dtype=float).reshape(-1, 2)
-        flat, centres = self._stencil_cells(positions)
-        free = b.known_free.ravel()
-        shift = 0.5 * (self.radius - self.core_radius)
-        out = []
-        for k, p in enumerate(positions):
-            dist = np.hypot(*(centres[k] - p).T)
-            idx = np.nonzero((dist <= self.radius) & free[flat[k]])[0]
-            ends = centres[k][idx]
-            starts = np.broadcast_to(p, ends.shape)
-            clear = b.line_of_sight(starts, ends)
-            robust = clear & (dist[idx] <= self.core_radius)
-            along = (ends - starts) / np.maximum(dist[idx], 1e-9)[:, None]
-            side = np.stack([-along[:, 1], along[:, 0]], axis=1) * shift
-            for sign in (1.0, -1.0):
-                r = np.nonzero(robust)[0]
-                robust[r] = b.line_of_sight(starts[r] + sign * side[r], ends[r] + sign * side[r])
-            out.append((flat[k][idx[clear]], flat[k][idx[robust]]))
-        return out
+        positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        seen, seen_starts, core, core_starts = kernels.station_views(
+            b.sight_clearance(), b.origin[0], b.origin[1], b.resolution / b.fine, b.resolution,
+            b.known_free, b.cells_of(positions), positions, self._offsets, self.radius,
+            self.core_radius, 0.5 * (self.radius - self.core_radius),
+        )  # fmt: skip
+        return list(
+            zip(np.split(seen, seen_starts[1:-1]), np.split(core, core_starts[1:-1]), strict=True)
+        )
 
     def exact_gains(self, positions: np.ndarray, demand: np.ndarray) -> np.ndarray:
         """Demand cells (B,) that stations at ``positions`` (B, 2) would each see exactly:

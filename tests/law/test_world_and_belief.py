@@ -293,3 +293,35 @@ def test_path_graph_allocates_each_origin_its_nearest_target_along_a_shortest_pa
         field = graph.distance(np.eye(1, passable.size, path[-1, 0] * 30 + path[-1, 1], bool)
                                .reshape(passable.shape))  # fmt: skip
         assert field[origin[0], origin[1]] == pytest.approx(d)  # and it is a shortest one
+
+
+def test_station_views_are_their_array_form(explored_small):
+    """Seen: known free, within r and a clear sight line. Supported: within r_core, and the
+    sight line still clear with both ends moved sideways by half the margin, either way."""
+    from gcs.landing import StationPlanner
+
+    world, belief = explored_small
+    planner = StationPlanner(belief, 6.0, 2.0, 1.0, 0.6)
+    rng = np.random.default_rng(9)
+    positions = rng.uniform(0.5, 19.5, (40, 2))
+    positions = positions[world.clearance(positions) > 0.3]
+    views = planner.station_views(positions)
+    cells = belief.cells_of(positions)
+    width = belief.shape[1]
+    flat = cells[:, 0:1] * width + cells[:, 1:2] + planner.stencil.flat_offsets(width)
+    shift = 0.5 * 0.6
+    lost_to_shift = 0
+    for k, p in enumerate(positions):
+        ends = belief.cell_centres(np.stack(np.divmod(flat[k], width), -1))
+        dist = np.hypot(*(ends - p).T)
+        candidate = (dist <= 6.0) & belief.known_free.ravel()[flat[k]]
+        clear = candidate & belief.line_of_sight(np.broadcast_to(p, ends.shape), ends)
+        side = np.stack([-(ends - p)[:, 1], (ends - p)[:, 0]], 1) / np.maximum(dist, 1e-9)[:, None]
+        robust = clear & (dist <= 5.4)
+        for sign in (1.0, -1.0):
+            moved = p + sign * shift * side
+            robust &= belief.line_of_sight(moved, ends + sign * shift * side)
+        assert np.array_equal(views[k][0], flat[k][clear])
+        assert np.array_equal(views[k][1], flat[k][robust])
+        lost_to_shift += int((clear & (dist <= 5.4) & ~robust).sum())
+    assert lost_to_shift > 0  # the pillar's edges are seen but not supported
