@@ -367,23 +367,11 @@ def descend(fields: np.ndarray, layers: np.ndarray, cells: np.ndarray, steps: in
     """The cells (N, steps + 1, 2) of a ``steps``-cell steepest descent from ``cells`` (N, 2).
 
     ``fields`` is a stack (F, H, W) of distance fields and ``layers`` (N,) names each row's.
-    Cells must lie at least ``steps`` cells inside the grid (the belief map's padding).
+    Each step moves to the lowest of the 8 neighbours if it is lower than the cell (the first
+    such neighbour on a tie), else stays. Cells must lie at least ``steps`` cells inside the
+    grid (the belief map's padding).
     """
-    _, h, w = fields.shape
-    flat = fields.reshape(len(fields), h * w)
-    rows = np.arange(len(cells))
-    current = cells[:, 0] * w + cells[:, 1]
-    value = flat[layers, current]
-    offsets = _NEIGHBOURS[:, 0] * w + _NEIGHBOURS[:, 1]
-    trail = np.empty((len(cells), steps + 1), dtype=np.intp)
-    trail[:, 0] = current
-    for k in range(steps):
-        nb = current[:, None] + offsets[None, :]
-        nb_value = flat[layers[:, None], nb]
-        best = np.argmin(nb_value, axis=1)
-        best_value = nb_value[rows, best]
-        better = best_value < value
-        current = np.where(better, nb[rows, best], current)
-        value = np.where(better, best_value, value)
-        trail[:, k + 1] = current
-    return np.stack([trail // w, trail % w], axis=-1)
+    return kernels.descend(
+        fields, np.ascontiguousarray(layers, dtype=np.int64),
+        np.ascontiguousarray(cells, dtype=np.int64), steps, _NEIGHBOURS,
+    )  # fmt: skip

@@ -563,3 +563,26 @@ def trace_back(predecessors: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, 
             at -= 1
             nodes[at] = node
     return nodes, bounds
+
+
+@njit(cache=True)
+def descend(
+    fields: np.ndarray, layers: np.ndarray, cells: np.ndarray, steps: int, neighbours: np.ndarray
+) -> np.ndarray:
+    """Steepest descent of ``steps`` cells on field ``layers[n]`` from each of ``cells``."""
+    trail = np.empty((cells.shape[0], steps + 1, 2), dtype=np.int64)
+    for n in range(cells.shape[0]):
+        field = fields[layers[n]]
+        y, x = cells[n, 0], cells[n, 1]
+        value = field[y, x]
+        trail[n, 0, 0], trail[n, 0, 1] = y, x
+        for k in range(steps):
+            best, by, bx = np.inf, y, x
+            for j in range(neighbours.shape[0]):
+                ny, nx = y + neighbours[j, 0], x + neighbours[j, 1]
+                if field[ny, nx] < best:
+                    best, by, bx = field[ny, nx], ny, nx
+            if best < value:
+                y, x, value = by, bx, best
+            trail[n, k + 1, 0], trail[n, k + 1, 1] = y, x
+    return trail

@@ -325,3 +325,29 @@ def test_station_views_are_their_array_form(explored_small):
         assert np.array_equal(views[k][1], flat[k][robust])
         lost_to_shift += int((clear & (dist <= 5.4) & ~robust).sum())
     assert lost_to_shift > 0  # the pillar's edges are seen but not supported
+
+
+def test_descend_follows_the_steepest_neighbour_until_none_is_lower():
+    from gcs.belief import PathGraph, descend
+
+    passable = np.ones((24, 24), dtype=bool)
+    passable[4:20, 12] = False
+    graph = PathGraph(passable, 0.5)
+    sources = np.zeros_like(passable)
+    sources[12, 20] = True
+    rng = np.random.default_rng(3)
+    fields = np.stack([graph.distance(sources), rng.random((24, 24))]).astype(np.float32)
+    cells = np.array([[12, 5], [8, 8], [12, 19], [10, 10]])
+    layers = np.array([0, 0, 0, 1])
+    trail = descend(fields, layers, cells, 6)
+    for n in range(len(cells)):
+        y, x = cells[n]
+        for k in range(6):  # the rule, one step at a time
+            around = [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+            low = min(around, key=lambda c: fields[layers[n]][c])
+            if fields[layers[n]][low] < fields[layers[n]][y, x]:
+                y, x = low
+            assert tuple(trail[n, k + 1]) == (y, x)
+    assert tuple(trail[2, -1]) == (12, 20)  # reaches the source, and stays
+    values = fields[0][trail[0, :, 0], trail[0, :, 1]]
+    assert np.all(np.diff(values) < 0)  # strictly downhill round the wall
