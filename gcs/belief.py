@@ -293,7 +293,10 @@ class PathGraph:
                 length *= 0.5 * (ends[flat[good]] + ends[self.cells[nb[good]]])
             weights.append(length)
         r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-        self.graph = csr_matrix((wt, (r, c)), shape=(flat.size, flat.size))
+        # Both directions stored: dijkstra(directed=True) would symmetrise it on every call.
+        self.graph = csr_matrix(
+            (np.r_[wt, wt], (np.r_[r, c], np.r_[c, r])), shape=(flat.size, flat.size)
+        )
         # Nearest passable cell of every cell: UAVs hugging a wall still get a path.
         if flat.size:
             _, (ny_, nx_) = ndimage.distance_transform_edt(~passable, return_indices=True)
@@ -309,7 +312,7 @@ class PathGraph:
         src = self.node_of[np.flatnonzero(sources.ravel() & self.passable.ravel())]
         out = np.full(int(np.prod(self.shape)), np.inf)
         if src.size:
-            out[self.cells] = dijkstra(self.graph, directed=False, indices=src, min_only=True)
+            out[self.cells] = dijkstra(self.graph, directed=True, indices=src, min_only=True)
         return out.reshape(self.shape)
 
     def allocate(
@@ -333,7 +336,7 @@ class PathGraph:
         unique_start = np.unique(start[valid])
         dist, pred, source = dijkstra(
             self.graph,
-            directed=False,
+            directed=True,
             indices=unique_start,
             min_only=True,
             return_predecessors=True,
