@@ -359,42 +359,32 @@ class DeploymentEngine:
         if seeking.any():
             goal[seeking] = self._goal_velocity(airborne[seeking], positions)
         flying = _FLYING[self.code[airborne]]
-        p = self.params
-        reach = law.interaction_reach(p.repulsion, p.alignment, p.braking, self.v_max)
-        pairs = law.neighbour_pairs(positions[airborne], max(reach, KEEP_RIGHT_REACH_M))
-        goal += law.keep_right(
-            positions[airborne], goal, KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED, pairs
-        )
         # On the final approach to a site by a wall, wall repulsion would hold a UAV off it;
         # the braking filter alone keeps it clear of the wall there.
         arriving = seeking & (
             np.hypot(*(positions[airborne] - self.goal[airborne]).T) < FINAL_APPROACH_M
         )
-        interaction = law.interaction_velocity(
+        p = self.params
+        # Half the acceleration for the goal, half kept for the braking filter's corrections;
+        # the braking filter comes last, so nothing added after it can bring two UAVs closer
+        # than they can brake.
+        v = law.interaction_step(
             positions[airborne],
-            np.where(flying[:, None], velocities[airborne], 0.0),
-            self.obstacle_points[airborne],
-            self.obstacle_valid[airborne] & ~arriving[:, None],
-            self.params.repulsion,
-            self.params.alignment,
-            self.params.shill,
-            self.v_max,
-            pairs,
-        )
-        # Half the acceleration for the goal, half kept for the braking filter's corrections.
-        limited = law.limit_velocity(
-            goal + interaction, velocities[airborne], self.v_max, 0.5 * self.a_max, dt
-        )
-        # Last, so nothing added after it can bring two UAVs closer than they can brake.
-        v = law.braking_filter(
-            positions[airborne],
-            np.where(flying[:, None], limited, 0.0),
+            velocities[airborne],
+            goal,
             flying,
             self.obstacle_points[airborne],
             self.obstacle_valid[airborne],
-            self.params.braking,
+            ~arriving,
+            p.repulsion,
+            p.alignment,
+            p.shill,
+            p.braking,
             self.v_max,
-            pairs,
+            0.5 * self.a_max,
+            dt,
+            KEEP_RIGHT_REACH_M,
+            KEEP_RIGHT_SPEED,
         )
         commands.velocity[airborne[flying]] = v[flying]
         commands.velocity[airborne[~flying]] = 0.0

@@ -372,3 +372,242 @@ def _chessboard_chamfer(d: np.ndarray) -> None:
                     if 0 <= x + dx < w and d[y + 1, x + dx] + 1 < best:
                         best = d[y + 1, x + dx] + 1
             d[y, x] = best
+
+
+# ----- UAV interactions (gcs.law, eq. 15–20, keep right, the braking filter) --------------------
+#
+# Loop forms of the array functions of :mod:`gcs.law`, in the same order of floating-point
+# operations, so they agree to the last bit on the same pair list. A pair list is the
+# candidates (P, 2) of one wide neighbour query; each kernel keeps the pairs nearer than its own
+# cutoff, as ``gcs.law.neighbour_pairs`` does with ``candidates``.
+
+
+@njit(cache=True)
+def _floor(x: float, floor: float) -> float:
+    """np.maximum(x, floor) for a scalar: NaN stays NaN."""
+    return floor if x < floor else x
+
+
+@njit(cache=True)
+def _at_most_one(x: float) -> float:
+    """np.minimum(1.0, x) for a scalar: NaN stays NaN."""
+    return 1.0 if x > 1.0 else x
+
+
+@njit(cache=True)
+def _braking_curve(r: float, a: float, p: float) -> float:
+    """``gcs.law.braking_curve`` D(r, a, p) (eq. 17) for a scalar."""
+    if r <= 0:
+        return 0.0
+    linear = r * p
+    if linear < a / p:
+        return linear
+    return math.sqrt(_floor(2.0 * a * r - a * a / (p * p), 0.0))
+
+
+@njit(cache=True)
+def keep_right(
+    positions: np.ndarray, goal: np.ndarray, pairs: np.ndarray, reach: float, speed: float
+) -> np.ndarray:
+    """``gcs.law.keep_right``: sidesteps (N, 2) for the candidate ``pairs`` within ``reach``.
+
+    Steps of meeting pairs add up on i first, then on j, in pair order, as ``np.add.at`` does.
+    """
+    n = positions.shape[0]
+    out = np.zeros((n, 2))
+    meeting = np.zeros(pairs.shape[0], dtype=np.bool_)
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        gx = positions[b, 0] - positions[a, 0]
+        gy = positions[b, 1] - positions[a, 1]
+        if not math.hypot(gx, gy) < reach:
+            continue
+        meeting[p] = (
+            goal[a, 0] * goal[b, 0] + goal[a, 1] * goal[b, 1] < 0
+            and gx * goal[a, 0] + gy * goal[a, 1] > 0
+            and -gx * goal[b, 0] + -gy * goal[b, 1] > 0
+        )
+    for side in range(2):
+        for p in range(pairs.shape[0]):
+            if meeting[p]:
+                a = pairs[p, side]
+                norm = _floor(math.hypot(goal[a, 0], goal[a, 1]), 1e-9)
+                out[a, 0] += speed * (goal[a, 1] / norm)
+                out[a, 1] += speed * (-goal[a, 0] / norm)
+    for a in range(n):
+        scale = _at_most_one(speed / _floor(math.hypot(out[a, 0], out[a, 1]), 1e-12))
+        out[a, 0] *= scale
+        out[a, 1] *= scale
+    return out
+
+
+@njit(cache=True)
+def interaction_velocity(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_valid: np.ndarray,
+    pairs: np.ndarray,
+    cutoff: float,
+    uav_range: float,
+    uav_gain: float,
+    slack: float,
+    stop_offset: float,
+    align_gain: float,
+    align_accel: float,
+    align_braking_gain: float,
+    obstacle_range: float,
+    obstacle_gain: float,
+    shill_speed: float,
+    shill_offset: float,
+    shill_accel: float,
+    shill_braking_gain: float,
+) -> np.ndarray:
+    """``gcs.law.interaction_velocity``: repulsion (eq. 15) and alignment (eq. 18–19) over the
+    candidate ``pairs`` within ``cutoff``, plus obstacle repulsion and shill alignment.
+
+    Each pairwise sum is Σ over pairs with i = u minus Σ over pairs with j = u, in pair order,
+    as ``gcs.law.sum_pairwise`` (``np.bincount``) forms it.
+    """
+    n, k_max = obstacle_valid.shape
+    rep_i = np.zeros((n, 2))
+    rep_j = np.zeros((n, 2))
+    ali_i = np.zeros((n, 2))
+    ali_j = np.zeros((n, 2))
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        dx = positions[a, 0] - positions[b, 0]
+        dy = positions[a, 1] - positions[b, 1]
+        r = math.hypot(dx, dy)
+        if not r < cutoff:
+            continue
+        magnitude = uav_gain * (uav_range - r) if r < uav_range else 0.0
+        rx = magnitude * dx / _floor(r, 1e-9)
+        ry = magnitude * dy / _floor(r, 1e-9)
+        rep_i[a, 0] += rx
+        rep_i[a, 1] += ry
+        rep_j[b, 0] += rx
+        rep_j[b, 1] += ry
+        ux = velocities[a, 0] - velocities[b, 0]
+        uy = velocities[a, 1] - velocities[b, 1]
+        speed = math.hypot(ux, uy)
+        allowed = max(slack, _braking_curve(r - stop_offset, align_accel, align_braking_gain))
+        excess = align_gain * (speed - allowed) if speed > allowed else 0.0
+        fx = -excess * ux / _floor(speed, 1e-9)
+        fy = -excess * uy / _floor(speed, 1e-9)
+        ali_i[a, 0] += fx
+        ali_i[a, 1] += fy
+        ali_j[b, 0] += fx
+        ali_j[b, 1] += fy
+    out = np.empty((n, 2))
+    for u in range(n):
+        px, py = positions[u, 0], positions[u, 1]
+        obs_x = 0.0
+        obs_y = 0.0
+        shill_x = 0.0
+        shill_y = 0.0
+        for k in range(k_max):
+            dx = px - obstacle_points[u, k, 0]
+            dy = py - obstacle_points[u, k, 1]
+            r = math.hypot(dx, dy)
+            valid = obstacle_valid[u, k]
+            near = valid and r < obstacle_range
+            magnitude = obstacle_gain * (obstacle_range - r) if near else 0.0
+            obs_x += magnitude * dx / _floor(r, 1e-9)
+            obs_y += magnitude * dy / _floor(r, 1e-9)
+            sx = shill_speed * dx / _floor(r, 1e-9) - velocities[u, 0]
+            sy = shill_speed * dy / _floor(r, 1e-9) - velocities[u, 1]
+            speed = math.hypot(sx, sy)
+            allowed = _braking_curve(r - shill_offset, shill_accel, shill_braking_gain)
+            excess = speed - allowed if valid and speed > allowed else 0.0
+            shill_x += excess * sx / _floor(speed, 1e-9)
+            shill_y += excess * sy / _floor(speed, 1e-9)
+        for c in range(2):
+            v = rep_i[u, c] - rep_j[u, c]
+            v += ali_i[u, c] - ali_j[u, c]
+            out[u, c] = v
+        out[u, 0] += obs_x
+        out[u, 1] += obs_y
+        out[u, 0] += shill_x
+        out[u, 1] += shill_y
+    return out
+
+
+@njit(cache=True)
+def limit_velocity(
+    desired: np.ndarray, current: np.ndarray, v_max: float, a_max: float, dt: float
+) -> np.ndarray:
+    """``gcs.law.limit_velocity``: |v| ≤ v_max, then |v − current| ≤ a_max·dt, row by row."""
+    out = np.empty_like(desired)
+    step_max = a_max * dt
+    for u in range(desired.shape[0]):
+        scale = _at_most_one(v_max / _floor(math.hypot(desired[u, 0], desired[u, 1]), 1e-12))
+        cx = desired[u, 0] * scale - current[u, 0]
+        cy = desired[u, 1] * scale - current[u, 1]
+        scale = _at_most_one(step_max / _floor(math.hypot(cx, cy), 1e-12))
+        out[u, 0] = current[u, 0] + cx * scale
+        out[u, 1] = current[u, 1] + cy * scale
+    return out
+
+
+@njit(cache=True)
+def braking_filter(
+    positions: np.ndarray,
+    desired: np.ndarray,
+    steered: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_valid: np.ndarray,
+    pairs: np.ndarray,
+    reach: float,
+    separation: float,
+    clearance: float,
+    accel: float,
+    gain: float,
+    iterations: int,
+) -> np.ndarray:
+    """``gcs.law.braking_filter`` over the candidate ``pairs`` within ``reach``: the caps of
+    every pair and wall point, relaxed together by ``relax_closing_speeds``."""
+    n, k_max = obstacle_valid.shape
+    keep = np.empty(pairs.shape[0], dtype=np.int64)
+    count = 0
+    for p in range(pairs.shape[0]):
+        dx = positions[pairs[p, 0], 0] - positions[pairs[p, 1], 0]
+        dy = positions[pairs[p, 0], 1] - positions[pairs[p, 1], 1]
+        if math.hypot(dx, dy) < reach:
+            keep[count] = p
+            count += 1
+    i = np.empty(count, dtype=np.int64)
+    j = np.empty(count, dtype=np.int64)
+    unit = np.empty((count, 2))
+    cap = np.empty(count)
+    share_i = np.empty(count)
+    share_j = np.empty(count)
+    for q in range(count):
+        a, b = pairs[keep[q], 0], pairs[keep[q], 1]
+        i[q], j[q] = a, b
+        nx = positions[b, 0] - positions[a, 0]
+        ny = positions[b, 1] - positions[a, 1]
+        r = math.hypot(nx, ny)
+        unit[q, 0] = nx / _floor(r, 1e-9)
+        unit[q, 1] = ny / _floor(r, 1e-9)
+        cap[q] = _braking_curve(r - separation, accel, gain)
+        both = steered[a] and steered[b]
+        share_i[q] = 0.5 if both else (1.0 if steered[a] else 0.0)
+        share_j[q] = 0.5 if both else (1.0 if steered[b] else 0.0)
+    wall_unit = np.empty((n, k_max, 2))
+    wall_cap = np.empty((n, k_max))
+    walls = np.empty((n, k_max), dtype=np.bool_)
+    for u in range(n):
+        for k in range(k_max):
+            tx = obstacle_points[u, k, 0] - positions[u, 0]
+            ty = obstacle_points[u, k, 1] - positions[u, 1]
+            d = math.hypot(tx, ty)
+            wall_unit[u, k, 0] = tx / _floor(d, 1e-9)
+            wall_unit[u, k, 1] = ty / _floor(d, 1e-9)
+            wall_cap[u, k] = _braking_curve(d - clearance, accel, gain)
+            walls[u, k] = obstacle_valid[u, k] and steered[u]
+    v = desired.copy()
+    relax_closing_speeds(
+        v, i, j, unit, cap, share_i, share_j, wall_unit, wall_cap, walls, iterations
+    )
+    return v

@@ -447,3 +447,90 @@ def interaction_velocity(
     v += obstacle_repulsion(positions, obstacle_points, obstacle_valid, repulsion)
     v += shill_alignment(positions, velocities, obstacle_points, obstacle_valid, shill)
     return v
+
+
+def interaction_step(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    goal: np.ndarray,
+    steered: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_valid: np.ndarray,
+    wall_terms: np.ndarray,
+    repulsion: RepulsionParams,
+    alignment: AlignmentParams,
+    shill: ShillParams,
+    braking: BrakingParams,
+    v_max: float,
+    a_max: float,
+    dt: float,
+    keep_right_reach: float,
+    keep_right_speed: float,
+) -> np.ndarray:
+    """Commanded velocities (N, 2) from the goal velocities, by the law's interactions in turn.
+
+    ``keep_right`` is added to ``goal``, then ``interaction_velocity``; ``limit_velocity``
+    saturates the sum against the measured ``velocities``; ``braking_filter`` has the last
+    word. UAVs not ``steered`` count as still for alignment and are commanded zero; obstacle
+    repulsion and shill alignment act only on the ``wall_terms`` UAVs, the braking filter
+    keeps every steered UAV clear of walls. One k-d tree query serves every pairwise term; the
+    rest runs in the loop forms of :mod:`gcs.kernels`, which follow these functions operation
+    by operation.
+    """
+    positions = np.ascontiguousarray(positions, dtype=float)
+    velocities = np.ascontiguousarray(velocities, dtype=float)
+    steered = np.ascontiguousarray(steered, dtype=bool)
+    obstacle_points = np.ascontiguousarray(obstacle_points, dtype=float)
+    obstacle_valid = np.ascontiguousarray(obstacle_valid, dtype=bool)
+    brake_reach = braking.uav_separation_m + braking_distance(
+        2 * v_max, braking.accel_m_s2, braking.gain_per_s
+    )
+    cutoff = max(
+        repulsion.uav_range_m,
+        alignment.stop_offset_m
+        + braking_distance(2 * v_max, alignment.braking_accel_m_s2, alignment.braking_gain_per_s),
+    )
+    # C-contiguous int64 whatever the pair count: one compiled signature of each kernel, so
+    # no compile mid-flight (see braking_filter).
+    reach = max(interaction_reach(repulsion, alignment, braking, v_max), keep_right_reach)
+    pairs = np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64)
+    goal = np.ascontiguousarray(goal, dtype=float)
+    goal = goal + kernels.keep_right(positions, goal, pairs, keep_right_reach, keep_right_speed)
+    seen = np.where(steered[:, None], velocities, 0.0)
+    goal += kernels.interaction_velocity(
+        positions,
+        seen,
+        obstacle_points,
+        obstacle_valid & wall_terms[:, None],
+        pairs,
+        float(cutoff),
+        float(repulsion.uav_range_m),
+        float(repulsion.uav_gain_per_s),
+        float(alignment.slack_m_s),
+        float(alignment.stop_offset_m),
+        float(alignment.gain),
+        float(alignment.braking_accel_m_s2),
+        float(alignment.braking_gain_per_s),
+        float(repulsion.obstacle_range_m),
+        float(repulsion.obstacle_gain_per_s),
+        float(shill.speed_m_s),
+        float(shill.stop_offset_m),
+        float(shill.braking_accel_m_s2),
+        float(shill.braking_gain_per_s),
+    )
+    limited = kernels.limit_velocity(goal, velocities, float(v_max), float(a_max), float(dt))
+    limited[~steered] = 0.0
+    return kernels.braking_filter(
+        positions,
+        limited,
+        steered,
+        obstacle_points,
+        obstacle_valid,
+        pairs,
+        float(brake_reach),
+        float(braking.uav_separation_m),
+        float(braking.obstacle_clearance_m),
+        float(braking.accel_m_s2),
+        float(braking.gain_per_s),
+        BRAKING_ITERATIONS,
+    )
