@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcs import law
-from gcs.scenario import AlignmentParams, BrakingParams, CoverageParams, RepulsionParams
+from gcs.scenario import (
+    AlignmentParams,
+    BrakingParams,
+    CoverageParams,
+    RepulsionParams,
+    ShillParams,
+)
 
 R, M, C0 = 5.0, 60.0, 40.0
 PARAMS = CoverageParams(C0=C0, sensing_radius_m=R, sensing_peak_per_s=M)
@@ -318,6 +324,176 @@ def test_compiled_sensing_matches_the_array_equations():
     assert u[:2] == pytest.approx(expected_u[:2], rel=1e-9)
     assert np.all(u[2] == 0.0)
     assert gamma_after == pytest.approx(expected_gamma, rel=1e-12)
+
+
+# ----- the compiled interactions ------------------------------------------------------------
+
+V_MAX, A_MAX, DT = 2.5, 1.5, 0.1
+KEEP_RIGHT = (4.0, 0.6)
+
+
+def _fleet(n: int, spread: float, seed: int) -> dict:
+    """A random airborne fleet: UAVs in a square of side ``spread``, each with 8 obstacle
+    points around it, about half of them valid; some UAVs unsteered, some without wall terms."""
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, spread, (n, 2))
+    bearing = rng.uniform(0, 2 * np.pi, (n, 8))
+    reach = rng.uniform(0.2, 3.0, (n, 8))
+    points = positions[:, None, :] + reach[..., None] * np.stack(
+        [np.sin(bearing), np.cos(bearing)], -1
+    )
+    return dict(
+        positions=positions,
+        velocities=rng.normal(0, 1.5, (n, 2)),
+        goal=rng.normal(0, 1.5, (n, 2)),
+        steered=rng.random(n) < 0.8,
+        obstacle_points=points,
+        obstacle_valid=rng.random((n, 8)) < 0.5,
+        wall_terms=rng.random(n) < 0.8,
+    )
+
+
+def _interaction_chain(f: dict, repulsion, alignment, shill, braking) -> np.ndarray:
+    """The tick's interactions by the array functions, as DeploymentEngine.step composed them."""
+    pos, steered = f["positions"], f["steered"]
+    reach = max(law.interaction_reach(repulsion, alignment, braking, V_MAX), KEEP_RIGHT[0])
+    pairs = law.neighbour_pairs(pos, reach)
+    goal = f["goal"] + law.keep_right(pos, f["goal"], *KEEP_RIGHT, pairs)
+    interaction = law.interaction_velocity(
+        pos,
+        np.where(steered[:, None], f["velocities"], 0.0),
+        f["obstacle_points"],
+        f["obstacle_valid"] & f["wall_terms"][:, None],
+        repulsion,
+        alignment,
+        shill,
+        V_MAX,
+        pairs,
+    )
+    limited = law.limit_velocity(goal + interaction, f["velocities"], V_MAX, A_MAX, DT)
+    return law.braking_filter(
+        pos,
+        np.where(steered[:, None], limited, 0.0),
+        steered,
+        f["obstacle_points"],
+        f["obstacle_valid"],
+        braking,
+        V_MAX,
+        pairs,
+    )
+
+
+def _interaction_step(f: dict, repulsion, alignment, shill, braking) -> np.ndarray:
+    return law.interaction_step(
+        f["positions"],
+        f["velocities"],
+        f["goal"],
+        f["steered"],
+        f["obstacle_points"],
+        f["obstacle_valid"],
+        f["wall_terms"],
+        repulsion,
+        alignment,
+        shill,
+        braking,
+        V_MAX,
+        A_MAX,
+        DT,
+        *KEEP_RIGHT,
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 40), spread=st.floats(0.5, 40.0), seed=st.integers(0, 2**32 - 1))
+def test_compiled_interactions_match_the_array_equations(n, spread, seed):
+    """gcs.kernels' keep_right, interaction_velocity, limit_velocity and braking_filter are the
+    array functions of gcs.law, in loops, on the same candidate pairs."""
+    from gcs import kernels
+
+    f = _fleet(n, spread, seed)
+    pos, vel, goal, steered = f["positions"], f["velocities"], f["goal"], f["steered"]
+    pts, valid = f["obstacle_points"], f["obstacle_valid"]
+    rep, ali, shill, brk = RepulsionParams(), AlignmentParams(), ShillParams(), BrakingParams()
+    pairs = law.neighbour_pairs(pos, 7.5).astype(np.int64)
+    kr = kernels.keep_right(pos, goal, pairs, *KEEP_RIGHT)
+    assert kr == pytest.approx(law.keep_right(pos, goal, *KEEP_RIGHT, pairs), rel=1e-9)
+    cutoff = 0.5 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
+    iv = kernels.interaction_velocity(
+        pos, vel, pts, valid, pairs, cutoff, 1.5, 3.0, 0.25, 0.5, 0.3, 2.0, 2.0,
+        1.0, 2.0, 1.0, 0.6, 2.0, 2.0,
+    )  # fmt: skip
+    expected = law.interaction_velocity(pos, vel, pts, valid, rep, ali, shill, V_MAX, pairs)
+    assert iv == pytest.approx(expected, rel=1e-9)
+    lv = kernels.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT)
+    assert lv == pytest.approx(law.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT), rel=1e-9)
+    reach = 0.9 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
+    bf = kernels.braking_filter(pos, lv, steered, pts, valid, pairs, reach, 0.9, 0.45, 2.0, 2.0, 12)
+    expected = law.braking_filter(pos, lv, steered, pts, valid, brk, V_MAX, pairs)
+    assert bf == pytest.approx(expected, rel=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 30), spread=st.floats(0.5, 30.0), seed=st.integers(0, 2**32 - 1))
+def test_compiled_interaction_step_is_the_array_chain(n, spread, seed):
+    """law.interaction_step (compiled) gives what the array functions give in turn."""
+    f = _fleet(n, spread, seed)
+    params = RepulsionParams(), AlignmentParams(), ShillParams(), BrakingParams()
+    out = _interaction_step(f, *params)
+    assert out == pytest.approx(_interaction_chain(f, *params), rel=1e-9)
+    assert np.all(out[~f["steered"]] == 0.0)
+
+
+@pytest.mark.parametrize(
+    ("n", "spread"),
+    [(1, 1.0), (2, 0.6), (2, 1.2), (2, 50.0), (3, 2.0), (12, 3.0), (40, 8.0)],
+)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_interaction_step_with_few_pairs(n, spread, seed):
+    """0 and 1 pairs, crowds, all steered or none, every obstacle point valid or none, and
+    other gains: the compiled step is still the array chain, and compiles no new signature."""
+    from gcs import kernels
+
+    params = (
+        RepulsionParams(uav_range_m=2.0, obstacle_range_m=1.5),
+        AlignmentParams(slack_m_s=0.1, gain=0.5),
+        ShillParams(speed_m_s=1.5),
+        BrakingParams(uav_separation_m=0.6),
+    )
+    f = _fleet(n, spread, seed)
+    f["velocities"] *= 3.0  # fast enough for alignment and the braking filter to act
+    _interaction_step(f, *params)
+    compiled = [kernels.keep_right, kernels.interaction_velocity, kernels.braking_filter]
+    signatures = [len(k.signatures) for k in compiled]
+    for steered, valid in [(None, None), (True, True), (False, False), (True, False)]:
+        g = dict(f)
+        if steered is not None:
+            g["steered"] = np.full(n, steered)
+            g["obstacle_valid"] = np.full((n, 8), valid)
+        out = _interaction_step(g, *params)
+        assert out == pytest.approx(_interaction_chain(g, *params), rel=1e-9)
+    assert [len(k.signatures) for k in compiled] == signatures
+
+
+def test_compiled_interactions_on_a_pair_and_a_wall():
+    """A hand-checked case: two steered UAVs closing head on, one of them at a wall."""
+    f = dict(
+        positions=np.array([[0.0, 0.0], [1.2, 0.0]]),
+        velocities=np.array([[1.0, 0.0], [-1.0, 0.0]]),
+        goal=np.array([[2.0, 0.0], [-2.0, 0.0]]),
+        steered=np.array([True, True]),
+        obstacle_points=np.zeros((2, 8, 2)),
+        obstacle_valid=np.zeros((2, 8), bool),
+        wall_terms=np.array([True, True]),
+    )
+    f["obstacle_points"][0, 0] = [0.0, 0.7]
+    f["obstacle_valid"][0, 0] = True
+    params = RepulsionParams(), AlignmentParams(), ShillParams(), BrakingParams()
+    out = _interaction_step(f, *params)
+    assert out == pytest.approx(_interaction_chain(f, *params), rel=1e-9)
+    # Closing at no more than the braking curve allows 1.2 m apart (0.9 m separation).
+    cap = float(law.braking_curve(1.2 - 0.9, 2.0, 2.0))
+    assert out[0, 0] - out[1, 0] <= cap + 1e-3
+    assert out[0, 1] < 0.0  # off the wall to the north, and keeping right (south)
 
 
 @settings(max_examples=25, deadline=None)
