@@ -378,8 +378,9 @@ def _chessboard_chamfer(d: np.ndarray) -> None:
 #
 # Loop forms of the array functions of :mod:`gcs.law`, in the same order of floating-point
 # operations, so they agree to the last bit on the same pair list. A pair list is the
-# candidates (P, 2) of one wide neighbour query; each kernel keeps the pairs nearer than its own
-# cutoff, as ``gcs.law.neighbour_pairs`` does with ``candidates``.
+# candidates (P, 2) of one wide neighbour query with their ``distance`` (P,) from
+# ``pair_distances``; each kernel keeps the pairs nearer than its own cutoff, as
+# ``gcs.law.neighbour_pairs`` does with ``candidates``.
 
 
 @njit(cache=True)
@@ -406,8 +407,23 @@ def _braking_curve(r: float, a: float, p: float) -> float:
 
 
 @njit(cache=True)
+def pair_distances(positions: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """‖q_i − q_j‖ (P,) of every pair (i, j), as np.hypot of the difference."""
+    out = np.empty(pairs.shape[0])
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        out[p] = math.hypot(positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1])
+    return out
+
+
+@njit(cache=True)
 def keep_right(
-    positions: np.ndarray, goal: np.ndarray, pairs: np.ndarray, reach: float, speed: float
+    positions: np.ndarray,
+    goal: np.ndarray,
+    pairs: np.ndarray,
+    distance: np.ndarray,
+    reach: float,
+    speed: float,
 ) -> np.ndarray:
     """``gcs.law.keep_right``: sidesteps (N, 2) for the candidate ``pairs`` within ``reach``.
 
@@ -418,10 +434,10 @@ def keep_right(
     meeting = np.zeros(pairs.shape[0], dtype=np.bool_)
     for p in range(pairs.shape[0]):
         a, b = pairs[p, 0], pairs[p, 1]
+        if not distance[p] < reach:
+            continue
         gx = positions[b, 0] - positions[a, 0]
         gy = positions[b, 1] - positions[a, 1]
-        if not math.hypot(gx, gy) < reach:
-            continue
         meeting[p] = (
             goal[a, 0] * goal[b, 0] + goal[a, 1] * goal[b, 1] < 0
             and gx * goal[a, 0] + gy * goal[a, 1] > 0
@@ -448,6 +464,7 @@ def interaction_velocity(
     obstacle_points: np.ndarray,
     obstacle_valid: np.ndarray,
     pairs: np.ndarray,
+    distance: np.ndarray,
     cutoff: float,
     uav_range: float,
     uav_gain: float,
@@ -475,12 +492,12 @@ def interaction_velocity(
     ali_i = np.zeros((n, 2))
     ali_j = np.zeros((n, 2))
     for p in range(pairs.shape[0]):
+        r = distance[p]
+        if not r < cutoff:
+            continue
         a, b = pairs[p, 0], pairs[p, 1]
         dx = positions[a, 0] - positions[b, 0]
         dy = positions[a, 1] - positions[b, 1]
-        r = math.hypot(dx, dy)
-        if not r < cutoff:
-            continue
         magnitude = uav_gain * (uav_range - r) if r < uav_range else 0.0
         rx = magnitude * dx / _floor(r, 1e-9)
         ry = magnitude * dy / _floor(r, 1e-9)
@@ -507,19 +524,19 @@ def interaction_velocity(
         shill_x = 0.0
         shill_y = 0.0
         for k in range(k_max):
+            if not obstacle_valid[u, k]:
+                continue  # the array form adds zero for it (a finite point)
             dx = px - obstacle_points[u, k, 0]
             dy = py - obstacle_points[u, k, 1]
             r = math.hypot(dx, dy)
-            valid = obstacle_valid[u, k]
-            near = valid and r < obstacle_range
-            magnitude = obstacle_gain * (obstacle_range - r) if near else 0.0
+            magnitude = obstacle_gain * (obstacle_range - r) if r < obstacle_range else 0.0
             obs_x += magnitude * dx / _floor(r, 1e-9)
             obs_y += magnitude * dy / _floor(r, 1e-9)
             sx = shill_speed * dx / _floor(r, 1e-9) - velocities[u, 0]
             sy = shill_speed * dy / _floor(r, 1e-9) - velocities[u, 1]
             speed = math.hypot(sx, sy)
             allowed = _braking_curve(r - shill_offset, shill_accel, shill_braking_gain)
-            excess = speed - allowed if valid and speed > allowed else 0.0
+            excess = speed - allowed if speed > allowed else 0.0
             shill_x += excess * sx / _floor(speed, 1e-9)
             shill_y += excess * sy / _floor(speed, 1e-9)
         for c in range(2):
@@ -558,6 +575,7 @@ def braking_filter(
     obstacle_points: np.ndarray,
     obstacle_valid: np.ndarray,
     pairs: np.ndarray,
+    distance: np.ndarray,
     reach: float,
     separation: float,
     clearance: float,
@@ -571,9 +589,7 @@ def braking_filter(
     keep = np.empty(pairs.shape[0], dtype=np.int64)
     count = 0
     for p in range(pairs.shape[0]):
-        dx = positions[pairs[p, 0], 0] - positions[pairs[p, 1], 0]
-        dy = positions[pairs[p, 0], 1] - positions[pairs[p, 1], 1]
-        if math.hypot(dx, dy) < reach:
+        if distance[p] < reach:
             keep[count] = p
             count += 1
     i = np.empty(count, dtype=np.int64)
@@ -587,7 +603,7 @@ def braking_filter(
         i[q], j[q] = a, b
         nx = positions[b, 0] - positions[a, 0]
         ny = positions[b, 1] - positions[a, 1]
-        r = math.hypot(nx, ny)
+        r = distance[keep[q]]
         unit[q, 0] = nx / _floor(r, 1e-9)
         unit[q, 1] = ny / _floor(r, 1e-9)
         cap[q] = _braking_curve(r - separation, accel, gain)
@@ -599,15 +615,101 @@ def braking_filter(
     walls = np.empty((n, k_max), dtype=np.bool_)
     for u in range(n):
         for k in range(k_max):
+            walls[u, k] = obstacle_valid[u, k] and steered[u]
+            if not walls[u, k]:
+                continue  # never read
             tx = obstacle_points[u, k, 0] - positions[u, 0]
             ty = obstacle_points[u, k, 1] - positions[u, 1]
             d = math.hypot(tx, ty)
             wall_unit[u, k, 0] = tx / _floor(d, 1e-9)
             wall_unit[u, k, 1] = ty / _floor(d, 1e-9)
             wall_cap[u, k] = _braking_curve(d - clearance, accel, gain)
-            walls[u, k] = obstacle_valid[u, k] and steered[u]
     v = desired.copy()
     relax_closing_speeds(
         v, i, j, unit, cap, share_i, share_j, wall_unit, wall_cap, walls, iterations
     )
     return v
+
+
+@njit(cache=True)
+def interaction_step(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    goal: np.ndarray,
+    steered: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_valid: np.ndarray,
+    wall_terms: np.ndarray,
+    pairs: np.ndarray,
+    keep_right_params: tuple,
+    repulsion: tuple,
+    alignment: tuple,
+    shill: tuple,
+    limits: tuple,
+    braking: tuple,
+    iterations: int,
+) -> np.ndarray:
+    """``gcs.law.interaction_step`` in one call: the kernels above in turn, on one pair list.
+
+    Parameter tuples, all floats: ``keep_right_params`` (reach, speed); ``repulsion`` (r0, p0
+    between UAVs, r0, p0 from obstacles); ``alignment`` (cutoff, v^f, r0^f, F_s, a^f, p^f);
+    ``shill`` (v_shill, r0_shill, a_shill, p_shill); ``limits`` (v_max, a_max, dt);
+    ``braking`` (reach, separation, clearance, a, p).
+    """
+    n, k_max = obstacle_valid.shape
+    distance = pair_distances(positions, pairs)
+    reach, speed = keep_right_params
+    desired = goal + keep_right(positions, goal, pairs, distance, reach, speed)
+    seen = np.zeros((n, 2))
+    repelled = np.zeros((n, k_max), dtype=np.bool_)
+    for u in range(n):
+        if steered[u]:
+            seen[u, 0], seen[u, 1] = velocities[u, 0], velocities[u, 1]
+        if wall_terms[u]:
+            repelled[u] = obstacle_valid[u]
+    uav_range, uav_gain, obstacle_range, obstacle_gain = repulsion
+    cutoff, slack, stop_offset, align_gain, align_accel, align_braking_gain = alignment
+    shill_speed, shill_offset, shill_accel, shill_braking_gain = shill
+    desired += interaction_velocity(
+        positions,
+        seen,
+        obstacle_points,
+        repelled,
+        pairs,
+        distance,
+        cutoff,
+        uav_range,
+        uav_gain,
+        slack,
+        stop_offset,
+        align_gain,
+        align_accel,
+        align_braking_gain,
+        obstacle_range,
+        obstacle_gain,
+        shill_speed,
+        shill_offset,
+        shill_accel,
+        shill_braking_gain,
+    )
+    v_max, a_max, dt = limits
+    limited = limit_velocity(desired, velocities, v_max, a_max, dt)
+    for u in range(n):
+        if not steered[u]:
+            limited[u, 0], limited[u, 1] = 0.0, 0.0
+    brake_reach, separation, clearance, accel, gain = braking
+    return braking_filter(
+        positions,
+        limited,
+        steered,
+        obstacle_points,
+        obstacle_valid,
+        pairs,
+        distance,
+        brake_reach,
+        separation,
+        clearance,
+        accel,
+        gain,
+        iterations,
+    )

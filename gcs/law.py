@@ -478,10 +478,6 @@ def interaction_step(
     by operation.
     """
     positions = np.ascontiguousarray(positions, dtype=float)
-    velocities = np.ascontiguousarray(velocities, dtype=float)
-    steered = np.ascontiguousarray(steered, dtype=bool)
-    obstacle_points = np.ascontiguousarray(obstacle_points, dtype=float)
-    obstacle_valid = np.ascontiguousarray(obstacle_valid, dtype=bool)
     brake_reach = braking.uav_separation_m + braking_distance(
         2 * v_max, braking.accel_m_s2, braking.gain_per_s
     )
@@ -490,47 +486,46 @@ def interaction_step(
         alignment.stop_offset_m
         + braking_distance(2 * v_max, alignment.braking_accel_m_s2, alignment.braking_gain_per_s),
     )
-    # C-contiguous int64 whatever the pair count: one compiled signature of each kernel, so
-    # no compile mid-flight (see braking_filter).
     reach = max(interaction_reach(repulsion, alignment, braking, v_max), keep_right_reach)
-    pairs = np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64)
-    goal = np.ascontiguousarray(goal, dtype=float)
-    goal = goal + kernels.keep_right(positions, goal, pairs, keep_right_reach, keep_right_speed)
-    seen = np.where(steered[:, None], velocities, 0.0)
-    goal += kernels.interaction_velocity(
+    # Contiguous, of fixed dtypes and all-float tuples whatever the pair count: one compiled
+    # signature, so no compile mid-flight (see braking_filter).
+    return kernels.interaction_step(
         positions,
-        seen,
-        obstacle_points,
-        obstacle_valid & wall_terms[:, None],
-        pairs,
-        float(cutoff),
-        float(repulsion.uav_range_m),
-        float(repulsion.uav_gain_per_s),
-        float(alignment.slack_m_s),
-        float(alignment.stop_offset_m),
-        float(alignment.gain),
-        float(alignment.braking_accel_m_s2),
-        float(alignment.braking_gain_per_s),
-        float(repulsion.obstacle_range_m),
-        float(repulsion.obstacle_gain_per_s),
-        float(shill.speed_m_s),
-        float(shill.stop_offset_m),
-        float(shill.braking_accel_m_s2),
-        float(shill.braking_gain_per_s),
-    )
-    limited = kernels.limit_velocity(goal, velocities, float(v_max), float(a_max), float(dt))
-    limited[~steered] = 0.0
-    return kernels.braking_filter(
-        positions,
-        limited,
-        steered,
-        obstacle_points,
-        obstacle_valid,
-        pairs,
-        float(brake_reach),
-        float(braking.uav_separation_m),
-        float(braking.obstacle_clearance_m),
-        float(braking.accel_m_s2),
-        float(braking.gain_per_s),
+        np.ascontiguousarray(velocities, dtype=float),
+        np.ascontiguousarray(goal, dtype=float),
+        np.ascontiguousarray(steered, dtype=bool),
+        np.ascontiguousarray(obstacle_points, dtype=float),
+        np.ascontiguousarray(obstacle_valid, dtype=bool),
+        np.ascontiguousarray(wall_terms, dtype=bool),
+        np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64),
+        (float(keep_right_reach), float(keep_right_speed)),
+        (
+            float(repulsion.uav_range_m),
+            float(repulsion.uav_gain_per_s),
+            float(repulsion.obstacle_range_m),
+            float(repulsion.obstacle_gain_per_s),
+        ),
+        (
+            float(cutoff),
+            float(alignment.slack_m_s),
+            float(alignment.stop_offset_m),
+            float(alignment.gain),
+            float(alignment.braking_accel_m_s2),
+            float(alignment.braking_gain_per_s),
+        ),
+        (
+            float(shill.speed_m_s),
+            float(shill.stop_offset_m),
+            float(shill.braking_accel_m_s2),
+            float(shill.braking_gain_per_s),
+        ),
+        (float(v_max), float(a_max), float(dt)),
+        (
+            float(brake_reach),
+            float(braking.uav_separation_m),
+            float(braking.obstacle_clearance_m),
+            float(braking.accel_m_s2),
+            float(braking.gain_per_s),
+        ),
         BRAKING_ITERATIONS,
     )

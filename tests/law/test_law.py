@@ -415,11 +415,13 @@ def test_compiled_interactions_match_the_array_equations(n, spread, seed):
     pts, valid = f["obstacle_points"], f["obstacle_valid"]
     rep, ali, shill, brk = RepulsionParams(), AlignmentParams(), ShillParams(), BrakingParams()
     pairs = law.neighbour_pairs(pos, 7.5).astype(np.int64)
-    kr = kernels.keep_right(pos, goal, pairs, *KEEP_RIGHT)
+    distance = kernels.pair_distances(pos, pairs)
+    assert distance == pytest.approx(np.hypot(*(pos[pairs[:, 0]] - pos[pairs[:, 1]]).T), rel=1e-12)
+    kr = kernels.keep_right(pos, goal, pairs, distance, *KEEP_RIGHT)
     assert kr == pytest.approx(law.keep_right(pos, goal, *KEEP_RIGHT, pairs), rel=1e-9)
     cutoff = 0.5 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
     iv = kernels.interaction_velocity(
-        pos, vel, pts, valid, pairs, cutoff, 1.5, 3.0, 0.25, 0.5, 0.3, 2.0, 2.0,
+        pos, vel, pts, valid, pairs, distance, cutoff, 1.5, 3.0, 0.25, 0.5, 0.3, 2.0, 2.0,
         1.0, 2.0, 1.0, 0.6, 2.0, 2.0,
     )  # fmt: skip
     expected = law.interaction_velocity(pos, vel, pts, valid, rep, ali, shill, V_MAX, pairs)
@@ -427,7 +429,9 @@ def test_compiled_interactions_match_the_array_equations(n, spread, seed):
     lv = kernels.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT)
     assert lv == pytest.approx(law.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT), rel=1e-9)
     reach = 0.9 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
-    bf = kernels.braking_filter(pos, lv, steered, pts, valid, pairs, reach, 0.9, 0.45, 2.0, 2.0, 12)
+    bf = kernels.braking_filter(
+        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 12
+    )
     expected = law.braking_filter(pos, lv, steered, pts, valid, brk, V_MAX, pairs)
     assert bf == pytest.approx(expected, rel=1e-9)
 
@@ -462,7 +466,7 @@ def test_compiled_interaction_step_with_few_pairs(n, spread, seed):
     f = _fleet(n, spread, seed)
     f["velocities"] *= 3.0  # fast enough for alignment and the braking filter to act
     _interaction_step(f, *params)
-    compiled = [kernels.keep_right, kernels.interaction_velocity, kernels.braking_filter]
+    compiled = [kernels.interaction_step, kernels.keep_right, kernels.braking_filter]
     signatures = [len(k.signatures) for k in compiled]
     for steered, valid in [(None, None), (True, True), (False, False), (True, False)]:
         g = dict(f)
