@@ -272,31 +272,13 @@ class PathGraph:
         node_of = np.full(passable.size, -1, dtype=np.intp)
         node_of[flat] = np.arange(flat.size)
         self.node_of = node_of
-        h, w = self.shape
-        iy, ix = np.unravel_index(flat, self.shape)
-        rows, cols, weights = [], [], []
-        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            jy, jx = iy + dy, ix + dx
-            ok = (jy >= 0) & (jy < h) & (jx >= 0) & (jx < w)
-            nb = np.full(flat.size, -1, dtype=np.intp)
-            nb[ok] = node_of[jy[ok] * w + jx[ok]]
-            good = nb >= 0
-            if dy and dx:
-                side_a = passable.ravel()[np.clip(iy + dy, 0, h - 1) * w + ix]
-                side_b = passable.ravel()[iy * w + np.clip(ix + dx, 0, w - 1)]
-                good &= side_a & side_b
-            rows.append(np.nonzero(good)[0])
-            cols.append(nb[good])
-            length = np.full(int(good.sum()), math.hypot(dy, dx) * resolution)
-            if cost is not None:
-                ends = cost.ravel()
-                length *= 0.5 * (ends[flat[good]] + ends[self.cells[nb[good]]])
-            weights.append(length)
-        r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-        # Both directions stored: dijkstra(directed=True) would symmetrise it on every call.
-        self.graph = csr_matrix(
-            (np.r_[wt, wt], (np.r_[r, c], np.r_[c, r])), shape=(flat.size, flat.size)
+        w = self.shape[1]
+        unit_cost = np.ones(self.shape) if cost is None else np.asarray(cost, dtype=float)
+        indptr, indices, lengths = kernels.grid_graph(
+            np.ascontiguousarray(passable), node_of.reshape(self.shape), unit_cost, resolution
         )
+        # Both directions stored, so dijkstra runs directed and does not symmetrise it per call.
+        self.graph = csr_matrix((lengths, indices, indptr), shape=(flat.size, flat.size))
         # Nearest passable cell of every cell: UAVs hugging a wall still get a path.
         if flat.size:
             _, (ny_, nx_) = ndimage.distance_transform_edt(~passable, return_indices=True)

@@ -927,3 +927,46 @@ def interaction_step(
         gain,
         iterations,
     )
+
+
+@njit(cache=True)
+def grid_graph(
+    passable: np.ndarray, node_of: np.ndarray, cost: np.ndarray, resolution: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR arrays (indptr, indices, lengths) of the 8-connected graph of passable cells.
+
+    Nodes are numbered in row-major order (``node_of``, −1 off the graph); a diagonal move
+    needs both cells beside it passable. A move is its length times the mean ``cost`` of its
+    two ends. Both directions are stored, each row's columns ascending.
+    """
+    h, w = passable.shape
+    nodes = 0
+    for y in range(h):
+        for x in range(w):
+            if passable[y, x]:
+                nodes += 1
+    indptr = np.zeros(nodes + 1, dtype=np.int64)
+    indices = np.empty(8 * nodes, dtype=np.int64)
+    lengths = np.empty(8 * nodes)
+    diagonal = math.hypot(1, 1) * resolution
+    k = n = 0
+    for y in range(h):
+        for x in range(w):
+            if not passable[y, x]:
+                continue
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    ny, nx = y + dy, x + dx
+                    if (dy == 0 and dx == 0) or ny < 0 or nx < 0 or ny >= h or nx >= w:
+                        continue
+                    if not passable[ny, nx]:
+                        continue
+                    if dy != 0 and dx != 0 and not (passable[ny, x] and passable[y, nx]):
+                        continue
+                    step = diagonal if dy != 0 and dx != 0 else resolution
+                    indices[k] = node_of[ny, nx]
+                    lengths[k] = step * (0.5 * (cost[y, x] + cost[ny, nx]))
+                    k += 1
+            n += 1
+            indptr[n] = k
+    return indptr, indices[:k], lengths[:k]

@@ -351,3 +351,25 @@ def test_descend_follows_the_steepest_neighbour_until_none_is_lower():
     assert tuple(trail[2, -1]) == (12, 20)  # reaches the source, and stays
     values = fields[0][trail[0, :, 0], trail[0, :, 1]]
     assert np.all(np.diff(values) < 0)  # strictly downhill round the wall
+
+
+def test_path_graph_moves_their_lengths_and_no_corner_cutting():
+    from gcs.belief import PathGraph
+
+    passable = np.ones((5, 5), dtype=bool)
+    passable[1, 2] = False
+    cost = np.ones((5, 5))
+    cost[3, 3] = 3.0
+    graph = PathGraph(passable, 0.5, cost)
+    g = graph.graph.toarray()
+    node = graph.node_of.reshape(5, 5)
+    assert node[1, 2] == -1 and graph.cells.size == 24
+    assert np.array_equal(g, g.T)  # both directions, once each
+    assert g[node[2, 2], node[2, 3]] == pytest.approx(0.5)
+    assert g[node[3, 1], node[2, 0]] == pytest.approx(0.5 * np.sqrt(2))
+    assert g[node[2, 2], node[3, 3]] == pytest.approx(0.5 * np.sqrt(2) * 2.0)  # mean cost 2
+    assert g[node[1, 1], node[2, 2]] == 0  # would cut the blocked cell's corner
+    assert g[node[1, 1], node[0, 2]] == 0  # so would this
+    assert g[node[0, 0], node[2, 2]] == 0  # not neighbours
+    # 72 moves on a free 5 × 5 grid, less the blocked cell's 8 and the 4 diagonals by it.
+    assert (g > 0).sum() == 2 * (72 - 8 - 4)
