@@ -73,6 +73,10 @@ class BeliefMap:
         self.scan_stencil = DiscStencil(sensor_max_range_m, grid.resolution)
         self.scanned_close = np.zeros(self.shape, dtype=bool)  # a scan was taken close by
         self._close_stencil = DiscStencil(SCANNED_CLOSE_M, grid.resolution).offsets
+        reach = math.ceil(SCANNED_CLOSE_M / grid.resolution)
+        dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
+        within = np.hypot(dy, dx) * grid.resolution <= SCANNED_CLOSE_M  # as an EDT would judge
+        self._close_reach = np.stack([dy[within], dx[within]], axis=1).astype(np.int64)
         self.fine = FINE_FACTOR
         self.surface = np.zeros((self.shape[0] * FINE_FACTOR, self.shape[1] * FINE_FACTOR), bool)
         self.version = 0  # bumped whenever free/occupied change
@@ -155,12 +159,8 @@ class BeliefMap:
         unknown there cannot be seen (inside a wall, a slot) and stops drawing UAVs; a boundary
         with no traversable cell that close can never be reached and draws none.
         """
-        near_unknown = ndimage.binary_dilation(self.unknown, structure=np.ones((3, 3), bool))
-        open_boundary = self.known_free & ~self.occupied & near_unknown & ~self.scanned_close
-        if not open_boundary.any():
-            return np.zeros_like(traversable)
-        gap = ndimage.distance_transform_edt(~open_boundary) * self.resolution
-        return traversable & (gap <= SCANNED_CLOSE_M)
+        boundary = self.known_free & ~self.occupied & ~self.scanned_close  # next to unknown?
+        return kernels.frontier(self.unknown, boundary, traversable, self._close_reach)
 
     # ----- learning from scans ---------------------------------------------------------------
     def integrate_scans(self, positions: np.ndarray, ranges: np.ndarray) -> None:

@@ -970,3 +970,29 @@ def grid_graph(
             n += 1
             indptr[n] = k
     return indptr, indices[:k], lengths[:k]
+
+
+@njit(cache=True)
+def frontier(
+    unknown: np.ndarray, boundary: np.ndarray, traversable: np.ndarray, reach: np.ndarray
+) -> np.ndarray:
+    """Traversable cells within ``reach`` (offsets) of a ``boundary`` cell that has an unknown
+    cell among its 8 neighbours."""
+    h, w = unknown.shape
+    out = np.zeros((h, w), dtype=np.bool_)
+    for y in range(h):
+        for x in range(w):
+            if not boundary[y, x]:
+                continue
+            open_ = False
+            for ny in range(max(y - 1, 0), min(y + 2, h)):
+                for nx in range(max(x - 1, 0), min(x + 2, w)):
+                    if unknown[ny, nx]:
+                        open_ = True
+            if not open_:
+                continue
+            for k in range(reach.shape[0]):
+                ty, tx = y + reach[k, 0], x + reach[k, 1]
+                if 0 <= ty < h and 0 <= tx < w and traversable[ty, tx]:
+                    out[ty, tx] = True
+    return out

@@ -373,3 +373,26 @@ def test_path_graph_moves_their_lengths_and_no_corner_cutting():
     assert g[node[0, 0], node[2, 2]] == 0  # not neighbours
     # 72 moves on a free 5 × 5 grid, less the blocked cell's 8 and the 4 diagonals by it.
     assert (g > 0).sum() == 2 * (72 - 8 - 4)
+
+
+def test_frontier_is_where_an_unknown_boundary_can_be_scanned_up_close():
+    """Traversable cells within 1 m of a known-free cell next to unknown space, as a Euclidean
+    distance transform would say; none once a scan was taken close to that boundary."""
+    from scipy import ndimage
+
+    from gcs.belief import SCANNED_CLOSE_M
+
+    world, mission = load_scenario("small")
+    belief = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    spot = np.array([[4.0, 4.0]])
+    belief.integrate_scans(spot, world.scan(spot))
+    traversable = belief.known_free & ~belief.occupied
+    frontier = belief.frontier(traversable)
+    near_unknown = ndimage.binary_dilation(belief.unknown, structure=np.ones((3, 3), bool))
+    open_boundary = belief.known_free & ~belief.occupied & near_unknown & ~belief.scanned_close
+    gap = ndimage.distance_transform_edt(~open_boundary) * belief.resolution
+    assert frontier.sum() > 20
+    assert np.array_equal(frontier, traversable & (gap <= SCANNED_CLOSE_M))
+    boundary_points = belief.cell_centres(np.argwhere(open_boundary))
+    belief.note_scan_positions(boundary_points)  # scanned from up close: resolved
+    assert not belief.frontier(traversable).any()
