@@ -239,6 +239,14 @@ class BeliefMap:
             self.sight_clearance(), self.origin[0], self.origin[1], fine_res, a, b
         )
 
+    def farthest_in_sight(self, a: np.ndarray, ahead: np.ndarray) -> np.ndarray:
+        """Index (N,) of the farthest of each row's points ``ahead`` (N, K, 2) in line of sight
+        from a[n] (N, 2), 0 if none is."""
+        return kernels.farthest_in_sight(
+            self.sight_clearance(), self.origin[0], self.origin[1], self.resolution / self.fine,
+            np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(ahead, dtype=float),
+        )  # fmt: skip
+
     def coverable(self) -> np.ndarray:
         """Known-free cells whose centre is outside the solid raster: sight can reach them."""
         solid = self.solid()

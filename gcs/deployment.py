@@ -489,9 +489,12 @@ class DeploymentEngine:
         """eq. 13 on distance fields: aim a few cells down each one's steepest descent."""
         cells = self.belief.cells_of(positions)
         steps = max(1, round(LOOKAHEAD_M / self.belief.resolution))
-        trail = descend(self.fields.stack, layers, cells, steps)
-        waypoints = self._in_sight(positions, self.belief.cell_centres(trail[:, 1:]))
-        ahead = self.belief.cells_of(waypoints)
+        trail = descend(self.fields.stack, layers, cells, steps)[:, 1:]
+        rows = np.arange(len(positions))
+        ahead = trail[
+            rows, self.belief.farthest_in_sight(positions, self.belief.cell_centres(trail))
+        ]
+        waypoints = self.belief.cell_centres(ahead)
         stack = self.fields.stack
         here = stack[layers, cells[:, 0], cells[:, 1]]
         there = stack[layers, ahead[:, 0], ahead[:, 1]]
@@ -506,11 +509,7 @@ class DeploymentEngine:
         Aiming past a corner would press the UAV into the wall: the braking filter stops it
         there, and the corner never gets turned.
         """
-        n, k = ahead.shape[:2]
-        starts = np.repeat(positions, k, axis=0)
-        clear = self.belief.line_of_sight(starts, ahead.reshape(-1, 2)).reshape(n, k)
-        last = np.where(clear.any(axis=1), k - 1 - np.argmax(clear[:, ::-1], axis=1), 0)
-        return ahead[np.arange(n), last]
+        return ahead[np.arange(len(ahead)), self.belief.farthest_in_sight(positions, ahead)]
 
     # ----- phase changes ---------------------------------------------------------------------
     def _land(self, t: float, uav: int, commands: Commands, **detail: object) -> None:

@@ -152,6 +152,29 @@ def sight_lines(
 
 
 @njit(cache=True)
+def farthest_in_sight(
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    a: np.ndarray,
+    ahead: np.ndarray,
+) -> np.ndarray:
+    """Index of the farthest of each row's points ``ahead`` (N, K, 2) with a clear segment
+    from a[n] (``_segment_clear``), else 0."""
+    out = np.zeros(a.shape[0], dtype=np.int64)
+    for n in range(a.shape[0]):
+        for k in range(ahead.shape[1] - 1, -1, -1):
+            if _segment_clear(
+                clearance, origin_x, origin_y, fine_res,
+                a[n, 0], a[n, 1], ahead[n, k, 0], ahead[n, k, 1],
+            ):  # fmt: skip
+                out[n] = k
+                break
+    return out
+
+
+@njit(cache=True)
 def exact_gains(
     clearance: np.ndarray,
     origin_x: float,

@@ -396,3 +396,16 @@ def test_frontier_is_where_an_unknown_boundary_can_be_scanned_up_close():
     boundary_points = belief.cell_centres(np.argwhere(open_boundary))
     belief.note_scan_positions(boundary_points)  # scanned from up close: resolved
     assert not belief.frontier(traversable).any()
+
+
+def test_farthest_point_in_sight_is_the_last_clear_one(explored_small):
+    world, belief = explored_small
+    rng = np.random.default_rng(11)
+    starts = rng.uniform(0.5, 19.5, (300, 2))
+    starts = starts[world.clearance(starts) > 0.3]
+    ahead = starts[:, None, :] + np.cumsum(rng.normal(0, 1.5, (len(starts), 4, 2)), axis=1)
+    picked = belief.farthest_in_sight(starts, ahead)
+    clear = belief.line_of_sight(np.repeat(starts, 4, axis=0), ahead.reshape(-1, 2)).reshape(-1, 4)
+    expected = np.where(clear.any(axis=1), 3 - np.argmax(clear[:, ::-1], axis=1), 0)
+    assert np.array_equal(picked, expected)
+    assert len(set(picked.tolist())) == 4 and (~clear).any(axis=1).sum() > 10
