@@ -12,9 +12,11 @@ vehicle that reaches it stops vertically and is on the ground.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 def limit_norm(v: np.ndarray, limit: float | np.ndarray) -> np.ndarray:
@@ -37,14 +39,64 @@ def step_velocity_tracking(
     pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, dt: float, limits: Limits
 ) -> tuple[np.ndarray, np.ndarray]:
     """Advance (N, 3) positions and velocities one step towards ``v_cmd``; returns new arrays."""
-    target = v_cmd.copy()
-    target[:, :2] = limit_norm(target[:, :2], limits.v_max)
-    target[:, 2] = np.clip(target[:, 2], -limits.v_down, limits.v_up)
-    new_vel = vel + limit_norm(target - vel, limits.a_max * dt)
-    new_vel[:, :2] = limit_norm(new_vel[:, :2], limits.v_max)
-    new_vel[:, 2] = np.clip(new_vel[:, 2], -limits.v_down, limits.v_up)
-    new_pos = pos + new_vel * dt
-    grounded = new_pos[:, 2] <= 0.0
-    new_pos[grounded, 2] = 0.0
-    new_vel[grounded, 2] = np.maximum(new_vel[grounded, 2], 0.0)
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    vel = np.ascontiguousarray(vel, dtype=np.float64)
+    v_cmd = np.ascontiguousarray(v_cmd, dtype=np.float64)
+    new_pos, new_vel = np.empty_like(pos), np.empty_like(vel)
+    _track(
+        pos,
+        vel,
+        v_cmd,
+        float(dt),
+        float(limits.v_max),
+        float(limits.a_max * dt),
+        float(limits.v_up),
+        float(limits.v_down),
+        new_pos,
+        new_vel,
+    )
     return new_pos, new_vel
+
+
+@njit(cache=True)
+def _clip(x: float, lo: float, hi: float) -> float:
+    """np.clip on one value (NaN passes through)."""
+    if not math.isnan(x) and not x > lo:
+        x = lo
+    if not math.isnan(x) and not x < hi:
+        x = hi
+    return x
+
+
+@njit(cache=True)
+def _track(pos, vel, v_cmd, dt, v_max, a_step, v_up, v_down, new_pos, new_vel):
+    """The whole step per vehicle, operation for operation as the array form in the docstring.
+
+    Norms are √(x² + y² [+ z²]) summed in index order and the scaling is ``lim / max(n, 1e-12)``
+    as :func:`limit_norm` does, so the result is bit for bit the vectorised numpy one.
+    """
+    for i in range(pos.shape[0]):
+        tx, ty = v_cmd[i, 0], v_cmd[i, 1]
+        n = math.sqrt(tx * tx + ty * ty)
+        if n > v_max:
+            s = v_max / max(n, 1e-12)
+            tx, ty = tx * s, ty * s
+        tz = _clip(v_cmd[i, 2], -v_down, v_up)
+        dx, dy, dz = tx - vel[i, 0], ty - vel[i, 1], tz - vel[i, 2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if n > a_step:
+            s = a_step / max(n, 1e-12)
+            dx, dy, dz = dx * s, dy * s, dz * s
+        vx, vy, vz = vel[i, 0] + dx, vel[i, 1] + dy, vel[i, 2] + dz
+        n = math.sqrt(vx * vx + vy * vy)
+        if n > v_max:
+            s = v_max / max(n, 1e-12)
+            vx, vy = vx * s, vy * s
+        vz = _clip(vz, -v_down, v_up)
+        pz = pos[i, 2] + vz * dt
+        if pz <= 0.0:
+            pz = 0.0
+            if not (vz > 0.0 or math.isnan(vz)):  # np.maximum(vz, 0.0): −0.0 becomes 0.0
+                vz = 0.0
+        new_pos[i, 0], new_pos[i, 1], new_pos[i, 2] = pos[i, 0] + vx * dt, pos[i, 1] + vy * dt, pz
+        new_vel[i, 0], new_vel[i, 1], new_vel[i, 2] = vx, vy, vz
