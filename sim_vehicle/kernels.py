@@ -7,6 +7,57 @@ import math
 import numpy as np
 from numba import njit
 
+# Relative slack around a squared-distance comparison: outside it, the comparison of the
+# squares decides the same as comparing math.hypot; inside it, hypot itself is asked.
+_SLACK = 1e-12
+
+
+@njit(cache=True)
+def _edge_offset(px: float, py: float, ax: float, ay: float, sx: float, sy: float):
+    """Vector from the point to its nearest point on the segment a → a + s."""
+    ll = sx * sx + sy * sy
+    f = 0.0 if ll == 0.0 else max(0.0, min(1.0, ((px - ax) * sx + (py - ay) * sy) / ll))
+    return ax + f * sx - px, ay + f * sy - py
+
+
+@njit(cache=True)
+def _within(dx: float, dy: float, reach: float, reach2: float) -> bool:
+    """``math.hypot(dx, dy) <= reach``, mostly without the hypot."""
+    d2 = dx * dx + dy * dy
+    if d2 < reach2 * (1.0 - _SLACK):
+        return True
+    if d2 > reach2 * (1.0 + _SLACK):
+        return False
+    return math.hypot(dx, dy) <= reach
+
+
+@njit(cache=True)
+def _near_edges(px, py, edge_a, edge_b, max_range, near):
+    """Fill ``near`` with the edges whose nearest point is within ``max_range``; the count."""
+    reach2 = max_range * max_range
+    count = 0
+    for e in range(edge_a.shape[0]):
+        ax, ay = edge_a[e, 0], edge_a[e, 1]
+        dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
+        if _within(dx, dy, max_range, reach2):
+            near[count] = e
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def _hit(px, py, rx, ry, ax, ay, sx, sy, best):
+    """Distance t along the ray to the segment if 0 < t < best (else best)."""
+    denom = rx * sy - ry * sx
+    if abs(denom) < 1e-12:
+        return best
+    qx, qy = ax - px, ay - py
+    t = (qx * sy - qy * sx) / denom
+    u = (qx * ry - qy * rx) / denom
+    if 0.0 < t < best and 0.0 <= u <= 1.0:
+        return t
+    return best
+
 
 @njit(cache=True)
 def cast_rays(
@@ -26,46 +77,160 @@ def cast_rays(
     near = np.empty(edge_a.shape[0], dtype=np.int64)
     for i in range(n):
         px, py = origins[i, 0], origins[i, 1]
-        count = 0
-        for e in range(edge_a.shape[0]):
-            ax, ay = edge_a[e, 0], edge_a[e, 1]
-            sx, sy = edge_b[e, 0] - ax, edge_b[e, 1] - ay
-            ll = sx * sx + sy * sy
-            f = 0.0 if ll == 0.0 else max(0.0, min(1.0, ((px - ax) * sx + (py - ay) * sy) / ll))
-            if math.hypot(ax + f * sx - px, ay + f * sy - py) <= max_range:
-                near[count] = e
-                count += 1
+        count = _near_edges(px, py, edge_a, edge_b, max_range, near)
         for j in range(k):
             rx, ry = directions[i, j, 0], directions[i, j, 1]
             best = max_range
             for c in range(count):
                 e = near[c]
                 ax, ay = edge_a[e, 0], edge_a[e, 1]
-                sx, sy = edge_b[e, 0] - ax, edge_b[e, 1] - ay
-                denom = rx * sy - ry * sx
-                if abs(denom) < 1e-12:
-                    continue
-                qx, qy = ax - px, ay - py
-                t = (qx * sy - qy * sx) / denom
-                u = (qx * ry - qy * rx) / denom
-                if 0.0 < t < best and 0.0 <= u <= 1.0:
-                    best = t
+                best = _hit(px, py, rx, ry, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay, best)
             out[i, j] = best
     return out
 
 
 @njit(cache=True)
+def cast_sector_rays(
+    origins: np.ndarray,
+    directions: np.ndarray,
+    increment: float,
+    edge_a: np.ndarray,
+    edge_b: np.ndarray,
+    max_range: float,
+) -> np.ndarray:
+    """:func:`cast_rays` for one fan of K rays, ray j at bearing j·increment, shared by all origins.
+
+    The same numbers, found faster: each nearby segment is tried only on the rays whose bearing
+    lies in the angle it subtends (widened by a sector each side), and a ray's distance is the
+    least t over the segments tried, whatever their order. A segment seen edge-on, or from
+    (almost) on it, is tried on every ray.
+    """
+    n, k = origins.shape[0], directions.shape[0]
+    out = np.full((n, k), max_range)
+    near = np.empty(edge_a.shape[0], dtype=np.int64)
+    two_pi = 2.0 * math.pi
+    for i in range(n):
+        px, py = origins[i, 0], origins[i, 1]
+        count = _near_edges(px, py, edge_a, edge_b, max_range, near)
+        for c in range(count):
+            e = near[c]
+            ax, ay = edge_a[e, 0], edge_a[e, 1]
+            bx, by = edge_b[e, 0], edge_b[e, 1]
+            sx, sy = bx - ax, by - ay
+            first, last = 0, k - 1  # every ray
+            ux, uy, vx, vy = ax - px, ay - py, bx - px, by - py
+            la, lb = ux * ux + uy * uy, vx * vx + vy * vy
+            if la > 1e-18 and lb > 1e-18:
+                start = math.atan2(ux, uy)  # bearing, clockwise from north
+                sweep = math.atan2(vx, vy) - start
+                if sweep > math.pi:
+                    sweep -= two_pi
+                elif sweep < -math.pi:
+                    sweep += two_pi
+                if abs(sweep) < math.pi - 0.05:
+                    if sweep < 0.0:
+                        start, sweep = start + sweep, -sweep
+                    if start < 0.0:
+                        start += two_pi
+                    first = math.floor(start / increment) - 1
+                    last = math.ceil((start + sweep) / increment) + 1
+                    if last - first >= k:
+                        first, last = 0, k - 1
+            for jj in range(first, last + 1):
+                j = jj % k
+                out[i, j] = _hit(
+                    px, py, directions[j, 0], directions[j, 1], ax, ay, sx, sy, out[i, j]
+                )
+    return out
+
+
+@njit(cache=True)
 def nearest_wall_distance(points: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray) -> np.ndarray:
-    """Distance (N,) from each point to the nearest wall segment."""
+    """Distance (N,) from each point to the nearest wall segment.
+
+    The least ``math.hypot`` over the segments, asked only of those whose squared distance is
+    within rounding of the least one.
+    """
+    m = edge_a.shape[0]
     out = np.empty(points.shape[0])
+    d2 = np.empty(m)
     for i in range(points.shape[0]):
         px, py = points[i, 0], points[i, 1]
-        best = np.inf
-        for e in range(edge_a.shape[0]):
+        least = np.inf
+        for e in range(m):
             ax, ay = edge_a[e, 0], edge_a[e, 1]
-            sx, sy = edge_b[e, 0] - ax, edge_b[e, 1] - ay
-            ll = sx * sx + sy * sy
-            f = 0.0 if ll == 0.0 else max(0.0, min(1.0, ((px - ax) * sx + (py - ay) * sy) / ll))
-            best = min(best, math.hypot(ax + f * sx - px, ay + f * sy - py))
+            dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
+            d2[e] = dx * dx + dy * dy
+            least = min(least, d2[e])
+        bound = least * (1.0 + _SLACK) + 1e-300
+        best = np.inf
+        for e in range(m):
+            if d2[e] <= bound:
+                ax, ay = edge_a[e, 0], edge_a[e, 1]
+                dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
+                best = min(best, math.hypot(dx, dy))
         out[i] = best
     return out
+
+
+@njit(cache=True)
+def segments_clear(
+    a: np.ndarray, b: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray
+) -> np.ndarray:
+    """True (M,) where segment a→b properly crosses no wall edge.
+
+    A crossing is |r × s| > 1e-12, 0 < t < 1 and 0 ≤ u ≤ 1 for ``a + t·r = e_a + u·s``, each
+    number computed as the vectorised test in ``World._crossings`` does.
+    """
+    out = np.empty(a.shape[0], dtype=np.bool_)
+    for i in range(a.shape[0]):
+        x, y = a[i, 0], a[i, 1]
+        rx, ry = b[i, 0] - x, b[i, 1] - y
+        clear = True
+        for e in range(edge_a.shape[0]):
+            sx, sy = edge_b[e, 0] - edge_a[e, 0], edge_b[e, 1] - edge_a[e, 1]
+            qx, qy = edge_a[e, 0] - x, edge_a[e, 1] - y
+            denom = rx * sy - ry * sx
+            if abs(denom) > 1e-12:
+                t = (qx * sy - qy * sx) / denom
+                u = (qx * ry - qy * rx) / denom
+                if t > 0.0 and t < 1.0 and u >= 0.0 and u <= 1.0:
+                    clear = False
+                    break
+        out[i] = clear
+    return out
+
+
+@njit(cache=True)
+def close_pairs(xy: np.ndarray, members: np.ndarray, reach: float):
+    """Least distance between any two of ``members`` (rows of xy), and the pairs within reach.
+
+    Distances are √(dx² + dy²), as scipy's cKDTree gives them; a pair is within reach when
+    dx² + dy² ≤ reach², as cKDTree.query_pairs decides. Pairs (P, 2) hold row numbers of xy,
+    smaller first, in ``members`` order.
+    """
+    m = members.shape[0]
+    least = np.inf
+    reach2 = reach * reach
+    count = 0
+    for p in range(m):
+        i = members[p]
+        for q in range(p + 1, m):
+            j = members[q]
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            d2 = dx * dx + dy * dy
+            least = min(least, d2)
+            if d2 <= reach2:
+                count += 1
+    pairs = np.empty((count, 2), dtype=np.int64)
+    if count:
+        c = 0
+        for p in range(m):
+            i = members[p]
+            for q in range(p + 1, m):
+                j = members[q]
+                dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+                if dx * dx + dy * dy <= reach2:
+                    pairs[c, 0], pairs[c, 1] = min(i, j), max(i, j)
+                    c += 1
+    return math.sqrt(least), pairs

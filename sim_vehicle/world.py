@@ -324,13 +324,14 @@ class World:
         return (np.abs(denom) > 1e-12) & (t > 0) & (t < 1) & (u >= 0) & (u <= 1)
 
     def line_of_sight(self, a: np.ndarray, b: np.ndarray, chunk: int = 8192) -> np.ndarray:
-        """True where the segment a→b (M, 2 each) crosses no wall or obstacle."""
-        a = np.asarray(a, dtype=float).reshape(-1, 2)
+        """True where the segment a→b (M, 2 each) crosses no wall or obstacle.
+
+        The test of :meth:`_crossings`, compiled (``chunk`` is no longer needed and ignored).
+        """
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
         b = np.broadcast_to(np.asarray(b, dtype=float).reshape(-1, 2), a.shape)
-        out = np.empty(len(a), dtype=bool)
-        for i in range(0, len(a), chunk):
-            out[i : i + chunk] = ~self._crossings(a[i : i + chunk], b[i : i + chunk]).any(axis=1)
-        return out
+        b = np.ascontiguousarray(b)
+        return kernels.segments_clear(a, b, self.edge_a, self.edge_b)
 
     def obstacles_crossed(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Number of distinct obstacles (and outer walls, counted once) each segment passes."""
@@ -378,9 +379,23 @@ class World:
         Sector k points at bearing k·increment clockwise from north (MAV_FRAME_LOCAL_NED).
         """
         sensor = self.spec.sensor
-        bearings = np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
-        dist = self.raycast(positions, bearing_unit(bearings), sensor.max_range_m)
+        o = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        dist = kernels.cast_sector_rays(
+            o,
+            self._sector_directions,
+            math.radians(sensor.increment_deg),
+            self.edge_a,
+            self.edge_b,
+            float(sensor.max_range_m),
+        )
         return np.maximum(dist, sensor.min_range_m)
+
+    @cached_property
+    def _sector_directions(self) -> np.ndarray:
+        """(sectors, 2) unit vectors of the scan's sectors, sector k at k·increment."""
+        sensor = self.spec.sensor
+        bearings = np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
+        return np.ascontiguousarray(bearing_unit(bearings))
 
     # ----- placements ----------------------------------------------------------------------
     def start_positions(

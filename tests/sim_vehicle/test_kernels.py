@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from hypothesis import given, settings
+import pytest
+import shapely
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from numba import njit
+from scipy.spatial import cKDTree
 
+from sim_vehicle import kernels
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
+from sim_vehicle.world import (
+    ObstacleSpec,
+    ScenarioSpec,
+    StartBoxSpec,
+    World,
+    bearing_unit,
+    load_world,
+)
 
 
 def _reference_step(pos, vel, v_cmd, dt, limits):
@@ -57,3 +72,179 @@ def test_velocity_tracking_takes_strided_views_and_leaves_inputs_alone():
     got = step_velocity_tracking(pos, vel, cmd, 0.1, limits)
     assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
     assert np.array_equal(big, before)
+
+
+# ----- ground-truth geometry ------------------------------------------------------------------
+def _odd_world() -> World:
+    """Slanted walls, a repeated vertex (a zero-length edge), vertices on shared lines."""
+    spec = ScenarioSpec(
+        name="odd",
+        area=[(0, 0), (30, 0), (30, 10), (30, 10), (22, 24), (0, 24)],
+        obstacles=[
+            ObstacleSpec(polygon=[(10, 5), (14, 9), (10, 13), (6, 9)]),  # a diamond
+            ObstacleSpec(polygon=[(18, 2), (25, 4), (19, 8)]),
+            ObstacleSpec(rect=(0, 16, 4, 18)),  # on the west wall
+            ObstacleSpec(rect=(14, 16, 18, 18)),  # in line with the one above
+        ],
+        start_box=StartBoxSpec(min=(1, 1), max=(5, 5)),
+        uavs=3,
+    )
+    return World(spec)
+
+
+WORLDS = {name: load_world(name) for name in ("small", "paper", "highrise")}
+WORLDS["odd"] = _odd_world()
+
+
+def _awkward_points(world: World, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Random points over (and a little beyond) the floor, plus vertices and points on edges."""
+    x0, y0, x1, y1 = world.bounds
+    pts = [rng.uniform((x0 - 1, y0 - 1), (x1 + 1, y1 + 1), (count, 2)), world.edge_a]
+    f = rng.uniform(0, 1, (len(world.edge_a), 1))
+    pts.append(world.edge_a + f * (world.edge_b - world.edge_a))
+    pts.append(world.edge_a + 0.5 * (world.edge_b - world.edge_a))
+    # on the lines through the vertices, where rays and segments meet vertices exactly
+    v = world.edge_a[rng.integers(0, len(world.edge_a), count // 4)]
+    pts.append(np.column_stack([v[:, 0], rng.uniform(y0, y1, len(v))]))
+    pts.append(np.column_stack([rng.uniform(x0, x1, len(v)), v[:, 1]]))
+    return np.concatenate(pts)
+
+
+@njit(cache=True)
+def _reference_nearest(points, edge_a, edge_b):
+    """The plain form: least hypot over every segment."""
+    out = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        px, py = points[i, 0], points[i, 1]
+        best = np.inf
+        for e in range(edge_a.shape[0]):
+            ax, ay = edge_a[e, 0], edge_a[e, 1]
+            sx, sy = edge_b[e, 0] - ax, edge_b[e, 1] - ay
+            ll = sx * sx + sy * sy
+            f = 0.0 if ll == 0.0 else max(0.0, min(1.0, ((px - ax) * sx + (py - ay) * sy) / ll))
+            best = min(best, math.hypot(ax + f * sx - px, ay + f * sy - py))
+        out[i] = best
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(WORLDS))
+def test_clearance_is_the_exact_distance_to_the_walls(name):
+    world = WORLDS[name]
+    pts = _awkward_points(world, np.random.default_rng(5), 3000)
+    got = world.clearance(pts)
+    want = _reference_nearest(pts, world.edge_a, world.edge_b)
+    assert np.abs(got).tobytes() == want.tobytes()
+    walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
+    exact = shapely.distance(walls, shapely.points(pts))
+    np.testing.assert_allclose(np.abs(got), exact, rtol=0, atol=1e-9)
+    inside = world.is_free(pts)
+    assert np.all(got[inside] >= 0) and np.all(got[~inside] <= 0)
+
+
+def _reference_clear(world, a, b):
+    with np.errstate(all="ignore"):
+        return ~world._crossings(a, b).any(axis=1)
+
+
+@pytest.mark.parametrize("name", sorted(WORLDS))
+def test_line_of_sight_is_the_vectorised_crossing_test(name):
+    world = WORLDS[name]
+    rng = np.random.default_rng(6)
+    pts = _awkward_points(world, rng, 2000)
+    a = pts[rng.integers(0, len(pts), 20000)]
+    b = pts[rng.integers(0, len(pts), 20000)]
+    b[:50] = a[:50]  # zero length
+    b[50:100] = world.edge_b[rng.integers(0, len(world.edge_b), 50)]  # ending on a vertex
+    ends = rng.integers(0, len(world.edge_a), 100)  # along a wall, and beyond it
+    a[100:200], b[100:200] = world.edge_a[ends], world.edge_b[ends]
+    a[200:300] = 2 * world.edge_a[ends] - world.edge_b[ends]
+    b[200:300] = 2 * world.edge_b[ends] - world.edge_a[ends]
+    assert np.array_equal(world.line_of_sight(a, b), _reference_clear(world, a, b))
+    assert np.array_equal(world.line_of_sight(a, b[0]), _reference_clear(world, a, b[:1]))
+
+
+segment_ends = st.tuples(st.floats(-1, 31), st.floats(-1, 25))
+
+
+@settings(max_examples=400, deadline=None)
+@given(p=segment_ends, q=segment_ends)
+def test_line_of_sight_agrees_with_shapely(p, q):
+    """Clear exactly when the segment meets no obstacle or outer wall (away from touching)."""
+    world = WORLDS["odd"]
+    seg = shapely.LineString([p, q]) if p != q else shapely.Point(p)
+    walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
+    ends = shapely.points([p, q])
+    assume(shapely.distance(walls, ends).min() > 1e-6)  # an end on a wall is a touch
+    vertices = shapely.points(np.concatenate([world.edge_a, world.edge_b]))
+    assume(shapely.distance(seg, vertices).min() > 1e-6)  # grazing a corner is a touch
+    ours = world.line_of_sight(np.array([p]), np.array([q]))[0]
+    assert ours == (not seg.intersects(walls))
+
+
+@settings(max_examples=200, deadline=None)
+@given(p=segment_ends, q=segment_ends, f=st.floats(0, 1))
+def test_line_of_sight_edge_cases_agree_with_the_crossing_test(p, q, f):
+    """Segments from a vertex, from a point on a wall and collinear with a wall."""
+    world = WORLDS["odd"]
+    e = int(f * (len(world.edge_a) - 1))
+    on = world.edge_a[e] + f * (world.edge_b[e] - world.edge_a[e])
+    a = np.array([p, world.edge_a[e], on, on, world.edge_a[e]])
+    b = np.array([q, q, q, world.edge_b[e], 2 * world.edge_b[e] - world.edge_a[e]])
+    assert np.array_equal(world.line_of_sight(a, b), _reference_clear(world, a, b))
+
+
+@pytest.mark.parametrize("name", sorted(WORLDS))
+def test_scan_fan_is_bit_for_bit_every_ray_tried(name):
+    world = WORLDS[name]
+    pts = _awkward_points(world, np.random.default_rng(7), 2000)
+    sensor = world.spec.sensor
+    bearings = np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
+    every = world.raycast(pts, bearing_unit(bearings), sensor.max_range_m)
+    assert world.scan(pts).tobytes() == np.maximum(every, sensor.min_range_m).tobytes()
+    # and a coarser fan, with a longer reach
+    fan = np.ascontiguousarray(bearing_unit(np.deg2rad(np.arange(8) * 45.0)))
+    got = kernels.cast_sector_rays(pts, fan, math.pi / 4, world.edge_a, world.edge_b, 25.0)
+    assert got.tobytes() == world.raycast(pts, fan, 25.0).tobytes()
+
+
+def test_raycast_agrees_with_shapely_on_slanted_walls():
+    world = WORLDS["odd"]
+    rng = np.random.default_rng(8)
+    origins = rng.uniform((0, 0), (30, 24), (80, 2))
+    origins = origins[world.is_free(origins)]
+    bearings = np.deg2rad(np.arange(0, 360, 5.0))
+    dist = world.scan(origins)
+    walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
+    for o, row in zip(origins, dist, strict=True):
+        rays = shapely.linestrings(
+            np.stack([np.broadcast_to(o, (72, 2)), o + 8.0 * bearing_unit(bearings)], 1)
+        )
+        hits = shapely.intersection(rays, walls)
+        exact = np.where(shapely.is_empty(hits), 8.0, shapely.distance(shapely.Point(o), hits))
+        np.testing.assert_allclose(row, np.maximum(exact, world.spec.sensor.min_range_m), atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    xy=hnp.arrays(
+        np.float64,
+        st.tuples(st.integers(2, 40), st.just(2)),
+        elements=st.one_of(st.floats(0, 6), st.sampled_from([0.0, 0.3, 0.4, 0.5, 1.0, 1.5])),
+    ),
+    reach=st.sampled_from([0.5, 0.3, 1.0]),
+)
+def test_close_pairs_are_what_ckdtree_finds(xy, reach):
+    members = np.arange(len(xy))
+    least, pairs = kernels.close_pairs(xy, members, reach)
+    tree = cKDTree(xy)
+    d, _ = tree.query(xy, k=2)
+    assert least == float(d[:, 1].min())
+    assert {tuple(p) for p in pairs.tolist()} == tree.query_pairs(reach)
+    some = members[::2]  # a subset keeps the row numbers of xy
+    if len(some) > 1:
+        least, pairs = kernels.close_pairs(xy, some, reach)
+        sub = cKDTree(xy[some])
+        assert least == float(sub.query(xy[some], k=2)[0][:, 1].min())
+        assert {tuple(p) for p in pairs.tolist()} == {
+            (int(some[a]), int(some[b])) for a, b in sub.query_pairs(reach)
+        }
