@@ -14,19 +14,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from scipy.spatial import cKDTree
 
 from sim_vehicle.dynamics import Limits, step_velocity_tracking
+from sim_vehicle.kernels import close_pairs
 from sim_vehicle.world import World
 
 from . import metrics
-from .deployment import AIRBORNE, DeploymentEngine, Phase
+from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases
 from .scenario import Mission, mission_of
 
 DT = 0.1  # s: the law and setpoint rate, 10 Hz as over MAVLink
 SNAPSHOT_TIMES = (10.0, 20.0, 40.0, 50.0, 60.0)  # the paper's Fig. 2 panels
 ALTITUDE_GAIN = 1.5  # 1/s: altitude hold while flying
 LANDING_CONFIRM_S = 2.0  # touchdown to disarmed, as PX4's COM_DISARM_LAND default
+_AIRBORNE = in_phases(*AIRBORNE)  # by phase code
 
 
 @dataclass
@@ -94,20 +95,21 @@ def simulate(
     step = 0
     t = 0.0
     cover_time = None
+    v_cmd = np.zeros((n, 3))
     while t < spec.time_limit_s:
         step += 1
         t = step * DT
-        airborne = np.isin(engine.phase, AIRBORNE) & ~confirmed
+        airborne = _AIRBORNE[engine.code] & ~confirmed
         if step % scan_every == 1 or scan_every == 1:
             scanning = np.nonzero(airborne & (pos[:, 2] > 0.05))[0]
             engine.observe_scans(scanning, pos[scanning, :2], world.scan(pos[scanning, :2]))
         commands = engine.step(t, pos[:, :2], vel[:, :2], DT)
         landing[commands.land] = True
-        v_cmd = np.zeros((n, 3))
         steer = ~np.isnan(commands.velocity[:, 0]) & ~landing
-        v_cmd[steer, :2] = commands.velocity[steer]
-        v_cmd[steer, 2] = ALTITUDE_GAIN * (altitude - pos[steer, 2])
-        v_cmd[landing, 2] = -limits.v_down
+        v_cmd[:, :2] = np.where(steer[:, None], commands.velocity, 0.0)
+        v_cmd[:, 2] = np.where(
+            steer, ALTITUDE_GAIN * (altitude - pos[:, 2]), np.where(landing, -limits.v_down, 0.0)
+        )
         old = pos
         pos, vel = step_velocity_tracking(pos, vel, v_cmd, DT, limits)
         # Walls stop a vehicle: it keeps its last position, as sim_vehicle's do.
@@ -126,14 +128,12 @@ def simulate(
         outside = now_outside
         idx = np.nonzero(flying)[0]
         if len(idx) > 1:
-            tree = cKDTree(pos[idx, :2])
-            d, _ = tree.query(pos[idx, :2], k=2)
-            min_sep = min(min_sep, float(d[:, 1].min()))
-            for a, b in tree.query_pairs(2 * body):
-                pair = (int(idx[a]), int(idx[b]))
-                if pair not in uav_contacts:
+            least, touching = close_pairs(pos, idx, 2 * body)
+            min_sep = min(min_sep, least)
+            for a, b in touching.tolist():
+                if (a, b) not in uav_contacts:
                     collisions += 1
-                    uav_contacts.add(pair)
+                    uav_contacts.add((a, b))
         # Touchdown, then the vehicle's disarm delay, then the engine hears of it.
         down = landing & (pos[:, 2] <= 0.0) & np.isnan(touchdown_at)
         touchdown_at[down] = t
