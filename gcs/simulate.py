@@ -114,16 +114,18 @@ def simulate(
         pos, vel = step_velocity_tracking(pos, vel, v_cmd, DT, limits)
         # Walls stop a vehicle: it keeps its last position, as sim_vehicle's do.
         flying = pos[:, 2] > 0.0
-        clear = world.clearance(pos[:, :2])
+        clear, inside = world.clearance_and_inside(pos[:, :2])
         contact = flying & (clear < body)
         new_contact = contact & ~in_wall_contact
         collisions += int(new_contact.sum())
         in_wall_contact = contact
-        pos[contact] = old[contact]
-        vel[contact] = 0.0
+        if contact.any():
+            pos[contact] = old[contact]
+            vel[contact] = 0.0
+            inside[contact] = shapely.contains_xy(world.area, pos[contact, 0], pos[contact, 1])
         if flying.any():
             min_clear = min(min_clear, float(clear[flying].min()))
-        now_outside = flying & ~shapely.contains_xy(world.area, pos[:, 0], pos[:, 1])
+        now_outside = flying & ~inside
         boundary_exits += int((now_outside & ~outside).sum())
         outside = now_outside
         idx = np.nonzero(flying)[0]

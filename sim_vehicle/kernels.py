@@ -174,6 +174,40 @@ def nearest_wall_distance(points: np.ndarray, edge_a: np.ndarray, edge_b: np.nda
 
 
 @njit(cache=True)
+def locate_points(
+    points: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray, edge_owner: np.ndarray, tol: float
+):
+    """Wall distance and side of each point: (distance, in_area, in_obstacle, certain), all (N,).
+
+    ``distance`` is :func:`nearest_wall_distance`. The sides come from crossing numbers: a
+    ray towards +x crosses the area outline (owner −1) or an obstacle's outline (owner k ≥ 0)
+    an odd number of times from inside it. Edges must come grouped by owner, area first, as
+    World builds them. The crossing abscissa is a few ulps off, so the side is ``certain``
+    only for a point farther than ``tol`` from every wall; for the others ask shapely.
+    """
+    n, m = points.shape[0], edge_a.shape[0]
+    dist = nearest_wall_distance(points, edge_a, edge_b)
+    in_area = np.zeros(n, dtype=np.bool_)
+    in_obstacle = np.zeros(n, dtype=np.bool_)
+    certain = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        px, py = points[i, 0], points[i, 1]
+        inside = False
+        for e in range(m):
+            ax, ay, bx, by = edge_a[e, 0], edge_a[e, 1], edge_b[e, 0], edge_b[e, 1]
+            if (ay > py) != (by > py) and px < ax + (py - ay) * (bx - ax) / (by - ay):
+                inside = not inside
+            if e == m - 1 or edge_owner[e + 1] != edge_owner[e]:  # the ring ends here
+                if edge_owner[e] < 0:
+                    in_area[i] = inside
+                elif inside:
+                    in_obstacle[i] = True
+                inside = False
+        certain[i] = dist[i] > tol
+    return dist, in_area, in_obstacle, certain
+
+
+@njit(cache=True)
 def segments_clear(
     a: np.ndarray, b: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray
 ) -> np.ndarray:

@@ -267,7 +267,9 @@ class World:
             owners.append(np.full(len(ring) - 1, owner))
         seg = np.concatenate(segs)
         self.edge_a, self.edge_b = seg[:, 0].copy(), seg[:, 1].copy()
-        self.edge_owner = np.concatenate(owners)
+        self.edge_owner = np.concatenate(owners).astype(np.int64)
+        # Farther than this from every wall, a crossing number decides a point's side exactly.
+        self._side_tolerance = 1e-9 * (1.0 + float(np.abs(seg).max()))
         self._build_distance_field()
 
     # ----- validation ----------------------------------------------------------------------
@@ -308,9 +310,25 @@ class World:
     # ----- exact segment queries -----------------------------------------------------------
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point (N, 2) to the nearest wall; negative inside an obstacle."""
+        return self.clearance_and_inside(points)[0]
+
+    def clearance_and_inside(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`clearance` of each point (N, 2), and whether it lies inside the area outline.
+
+        Inside means as ``shapely.contains_xy`` has it (a point on the outline is not), and the
+        clearance is negative where :meth:`is_free` is false. Both come from one compiled pass;
+        the few points within rounding of a wall are settled by shapely.
+        """
         p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
-        d = kernels.nearest_wall_distance(p, self.edge_a, self.edge_b)
-        return np.where(self.is_free(p), d, -d)
+        d, in_area, in_obstacle, certain = kernels.locate_points(
+            p, self.edge_a, self.edge_b, self.edge_owner, self._side_tolerance
+        )
+        free = in_area & ~in_obstacle
+        if not certain.all():
+            unsure = np.nonzero(~certain)[0]
+            free[unsure] = self.is_free(p[unsure])
+            in_area[unsure] = shapely.contains_xy(self.area, p[unsure, 0], p[unsure, 1])
+        return np.where(free, d, -d), in_area
 
     def _crossings(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(M, E) bool: segment a→b properly crosses wall edge e."""

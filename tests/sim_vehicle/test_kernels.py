@@ -137,8 +137,27 @@ def test_clearance_is_the_exact_distance_to_the_walls(name):
     walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
     exact = shapely.distance(walls, shapely.points(pts))
     np.testing.assert_allclose(np.abs(got), exact, rtol=0, atol=1e-9)
-    inside = world.is_free(pts)
-    assert np.all(got[inside] >= 0) and np.all(got[~inside] <= 0)
+    free = world.is_free(pts)
+    assert np.all(got[free] >= 0) and np.all(got[~free] <= 0)
+    assert np.array_equal(got, np.where(free, want, -want))  # the sign is shapely's, always
+    clear, inside = world.clearance_and_inside(pts)
+    assert clear.tobytes() == got.tobytes()
+    assert np.array_equal(inside, shapely.contains_xy(world.area, pts[:, 0], pts[:, 1]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    x=st.one_of(st.floats(-1, 31), st.sampled_from([0.0, 4.0, 6.0, 10.0, 14.0, 30.0])),
+    y=st.one_of(st.floats(-1, 25), st.sampled_from([0.0, 9.0, 10.0, 16.0, 18.0, 24.0])),
+    nudge=st.sampled_from([0.0, 1e-12, -1e-12, 1e-8, -1e-8]),
+)
+def test_side_of_a_point_is_shapelys_even_next_to_a_wall(x, y, nudge):
+    world = WORLDS["odd"]
+    pts = np.array([[x, y], [x + nudge, y], [x, y + nudge]])
+    clear, inside = world.clearance_and_inside(pts)
+    assert np.array_equal(clear >= 0, world.is_free(pts) | (clear == 0))
+    assert np.array_equal(np.signbit(clear), ~world.is_free(pts))
+    assert np.array_equal(inside, shapely.contains_xy(world.area, pts[:, 0], pts[:, 1]))
 
 
 def _reference_clear(world, a, b):
