@@ -116,8 +116,7 @@ def simulate(
         flying = pos[:, 2] > 0.0
         clear, inside = world.clearance_and_inside(pos[:, :2])
         contact = flying & (clear < body)
-        new_contact = contact & ~in_wall_contact
-        collisions += int(new_contact.sum())
+        collisions += int(np.count_nonzero(contact & ~in_wall_contact))
         in_wall_contact = contact
         if contact.any():
             pos[contact] = old[contact]
@@ -126,7 +125,7 @@ def simulate(
         if flying.any():
             min_clear = min(min_clear, float(clear[flying].min()))
         now_outside = flying & ~inside
-        boundary_exits += int((now_outside & ~outside).sum())
+        boundary_exits += int(np.count_nonzero(now_outside & ~outside))
         outside = now_outside
         idx = np.nonzero(flying)[0]
         if len(idx) > 1:
@@ -137,12 +136,13 @@ def simulate(
                     collisions += 1
                     uav_contacts.add((a, b))
         # Touchdown, then the vehicle's disarm delay, then the engine hears of it.
-        down = landing & (pos[:, 2] <= 0.0) & np.isnan(touchdown_at)
-        touchdown_at[down] = t
-        ready = landing & ~confirmed & (t - touchdown_at >= LANDING_CONFIRM_S)
-        for uav in np.nonzero(ready)[0]:
-            confirmed[uav] = True
-            engine.on_landed(int(uav), pos[uav, :2].copy(), t)
+        if landing.any():
+            down = landing & (pos[:, 2] <= 0.0) & np.isnan(touchdown_at)
+            touchdown_at[down] = t
+            ready = landing & ~confirmed & (t - touchdown_at >= LANDING_CONFIRM_S)
+            for uav in np.nonzero(ready)[0]:
+                confirmed[uav] = True
+                engine.on_landed(int(uav), pos[uav, :2].copy(), t)
         if pending_snaps and t >= pending_snaps[0] - 1e-9:
             pending_snaps.pop(0)
             snapshots.append(_snapshot(t, pos, engine))

@@ -145,31 +145,37 @@ def cast_sector_rays(
 
 
 @njit(cache=True)
-def nearest_wall_distance(points: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray) -> np.ndarray:
-    """Distance (N,) from each point to the nearest wall segment.
+def _nearest(px: float, py: float, edge_a: np.ndarray, edge_b: np.ndarray, d2: np.ndarray) -> float:
+    """Least ``math.hypot`` from the point to a segment, asked only of the few that can be least.
 
-    The least ``math.hypot`` over the segments, asked only of those whose squared distance is
-    within rounding of the least one.
+    The squared distance and the hypot of a segment come from the same offset (dx, dy), so they
+    agree to a few ulps: every segment whose hypot could be the least has a squared distance
+    within ``_SLACK`` of the least one, and only those are asked for the hypot.
     """
     m = edge_a.shape[0]
-    out = np.empty(points.shape[0])
-    d2 = np.empty(m)
-    for i in range(points.shape[0]):
-        px, py = points[i, 0], points[i, 1]
-        least = np.inf
-        for e in range(m):
+    least = np.inf
+    for e in range(m):
+        ax, ay = edge_a[e, 0], edge_a[e, 1]
+        dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
+        d2[e] = dx * dx + dy * dy
+        least = min(least, d2[e])
+    bound = least * (1.0 + _SLACK) + 1e-300
+    best = np.inf
+    for e in range(m):
+        if d2[e] <= bound:
             ax, ay = edge_a[e, 0], edge_a[e, 1]
             dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
-            d2[e] = dx * dx + dy * dy
-            least = min(least, d2[e])
-        bound = least * (1.0 + _SLACK) + 1e-300
-        best = np.inf
-        for e in range(m):
-            if d2[e] <= bound:
-                ax, ay = edge_a[e, 0], edge_a[e, 1]
-                dx, dy = _edge_offset(px, py, ax, ay, edge_b[e, 0] - ax, edge_b[e, 1] - ay)
-                best = min(best, math.hypot(dx, dy))
-        out[i] = best
+            best = min(best, math.hypot(dx, dy))
+    return best
+
+
+@njit(cache=True)
+def nearest_wall_distance(points: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray) -> np.ndarray:
+    """Distance (N,) from each point to the nearest wall segment: the least hypot over them."""
+    out = np.empty(points.shape[0])
+    d2 = np.empty(edge_a.shape[0])
+    for i in range(points.shape[0]):
+        out[i] = _nearest(points[i, 0], points[i, 1], edge_a, edge_b, d2)
     return out
 
 
@@ -227,10 +233,11 @@ def segments_clear(
             denom = rx * sy - ry * sx
             if abs(denom) > 1e-12:
                 t = (qx * sy - qy * sx) / denom
-                u = (qx * ry - qy * rx) / denom
-                if t > 0.0 and t < 1.0 and u >= 0.0 and u <= 1.0:
-                    clear = False
-                    break
+                if t > 0.0 and t < 1.0:
+                    u = (qx * ry - qy * rx) / denom
+                    if u >= 0.0 and u <= 1.0:
+                        clear = False
+                        break
         out[i] = clear
     return out
 
