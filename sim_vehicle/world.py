@@ -347,8 +347,10 @@ class World:
         The test of :meth:`_crossings`, compiled (``chunk`` is no longer needed and ignored).
         """
         a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
-        b = np.broadcast_to(np.asarray(b, dtype=float).reshape(-1, 2), a.shape)
-        b = np.ascontiguousarray(b)
+        b = np.asarray(b, dtype=float).reshape(-1, 2)
+        if b.shape != a.shape:  # one end shared by every segment
+            b = np.broadcast_to(b, a.shape)
+        b = np.ascontiguousarray(b)  # (a broadcast view would be read-only: a second signature)
         return kernels.segments_clear(a, b, self.edge_a, self.edge_b)
 
     def obstacles_crossed(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -193,9 +193,10 @@ def test_line_of_sight_agrees_with_shapely(p, q):
     seg = shapely.LineString([p, q]) if p != q else shapely.Point(p)
     walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
     ends = shapely.points([p, q])
-    assume(shapely.distance(walls, ends).min() > 1e-6)  # an end on a wall is a touch
     vertices = shapely.points(np.concatenate([world.edge_a, world.edge_b]))
-    assume(shapely.distance(seg, vertices).min() > 1e-6)  # grazing a corner is a touch
+    with np.errstate(invalid="ignore"):  # a segment a few ulps long
+        assume(shapely.distance(walls, ends).min() > 1e-6)  # an end on a wall is a touch
+        assume(shapely.distance(seg, vertices).min() > 1e-6)  # grazing a corner is a touch
     ours = world.line_of_sight(np.array([p]), np.array([q]))[0]
     assert ours == (not seg.intersects(walls))
 
