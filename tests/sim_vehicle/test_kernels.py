@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import assume, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from numba import njit
@@ -185,7 +185,7 @@ def test_line_of_sight_is_the_vectorised_crossing_test(name):
 segment_ends = st.tuples(st.floats(-1, 31), st.floats(-1, 25))
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(p=segment_ends, q=segment_ends)
 def test_line_of_sight_agrees_with_shapely(p, q):
     """Clear exactly when the segment meets no obstacle or outer wall (away from touching)."""
@@ -194,7 +194,7 @@ def test_line_of_sight_agrees_with_shapely(p, q):
     walls = shapely.union_all([world.area.exterior, *(o.exterior for o in world.obstacles)])
     ends = shapely.points([p, q])
     vertices = shapely.points(np.concatenate([world.edge_a, world.edge_b]))
-    with np.errstate(invalid="ignore"):  # a segment a few ulps long
+    with np.errstate(all="ignore"):  # a segment a few ulps long
         assume(shapely.distance(walls, ends).min() > 1e-6)  # an end on a wall is a touch
         assume(shapely.distance(seg, vertices).min() > 1e-6)  # grazing a corner is a touch
     ours = world.line_of_sight(np.array([p]), np.array([q]))[0]
