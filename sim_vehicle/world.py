@@ -267,7 +267,9 @@ class World:
             owners.append(np.full(len(ring) - 1, owner))
         seg = np.concatenate(segs)
         self.edge_a, self.edge_b = seg[:, 0].copy(), seg[:, 1].copy()
-        self.edge_owner = np.concatenate(owners)
+        self.edge_owner = np.concatenate(owners).astype(np.int64)
+        # Farther than this from every wall, a crossing number decides a point's side exactly.
+        self._side_tolerance = 1e-9 * (1.0 + float(np.abs(seg).max()))
         self._build_distance_field()
 
     # ----- validation ----------------------------------------------------------------------
@@ -308,9 +310,25 @@ class World:
     # ----- exact segment queries -----------------------------------------------------------
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point (N, 2) to the nearest wall; negative inside an obstacle."""
+        return self.clearance_and_inside(points)[0]
+
+    def clearance_and_inside(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`clearance` of each point (N, 2), and whether it lies inside the area outline.
+
+        Inside means as ``shapely.contains_xy`` has it (a point on the outline is not), and the
+        clearance is negative where :meth:`is_free` is false. Both come from one compiled pass;
+        the few points within rounding of a wall are settled by shapely.
+        """
         p = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
-        d = kernels.nearest_wall_distance(p, self.edge_a, self.edge_b)
-        return np.where(self.is_free(p), d, -d)
+        d, in_area, in_obstacle, certain = kernels.locate_points(
+            p, self.edge_a, self.edge_b, self.edge_owner, self._side_tolerance
+        )
+        free = in_area & ~in_obstacle
+        if not certain.all():
+            unsure = np.nonzero(~certain)[0]
+            free[unsure] = self.is_free(p[unsure])
+            in_area[unsure] = shapely.contains_xy(self.area, p[unsure, 0], p[unsure, 1])
+        return np.where(free, d, -d), in_area
 
     def _crossings(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(M, E) bool: segment a→b properly crosses wall edge e."""
@@ -324,13 +342,16 @@ class World:
         return (np.abs(denom) > 1e-12) & (t > 0) & (t < 1) & (u >= 0) & (u <= 1)
 
     def line_of_sight(self, a: np.ndarray, b: np.ndarray, chunk: int = 8192) -> np.ndarray:
-        """True where the segment a→b (M, 2 each) crosses no wall or obstacle."""
-        a = np.asarray(a, dtype=float).reshape(-1, 2)
-        b = np.broadcast_to(np.asarray(b, dtype=float).reshape(-1, 2), a.shape)
-        out = np.empty(len(a), dtype=bool)
-        for i in range(0, len(a), chunk):
-            out[i : i + chunk] = ~self._crossings(a[i : i + chunk], b[i : i + chunk]).any(axis=1)
-        return out
+        """True where the segment a→b (M, 2 each) crosses no wall or obstacle.
+
+        The test of :meth:`_crossings`, compiled (``chunk`` is no longer needed and ignored).
+        """
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        b = np.asarray(b, dtype=float).reshape(-1, 2)
+        if b.shape != a.shape:  # one end shared by every segment
+            b = np.broadcast_to(b, a.shape)
+        b = np.ascontiguousarray(b)  # (a broadcast view would be read-only: a second signature)
+        return kernels.segments_clear(a, b, self.edge_a, self.edge_b)
 
     def obstacles_crossed(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Number of distinct obstacles (and outer walls, counted once) each segment passes."""
@@ -378,9 +399,23 @@ class World:
         Sector k points at bearing k·increment clockwise from north (MAV_FRAME_LOCAL_NED).
         """
         sensor = self.spec.sensor
-        bearings = np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
-        dist = self.raycast(positions, bearing_unit(bearings), sensor.max_range_m)
+        o = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        dist = kernels.cast_sector_rays(
+            o,
+            self._sector_directions,
+            math.radians(sensor.increment_deg),
+            self.edge_a,
+            self.edge_b,
+            float(sensor.max_range_m),
+        )
         return np.maximum(dist, sensor.min_range_m)
+
+    @cached_property
+    def _sector_directions(self) -> np.ndarray:
+        """(sectors, 2) unit vectors of the scan's sectors, sector k at k·increment."""
+        sensor = self.spec.sensor
+        bearings = np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
+        return np.ascontiguousarray(bearing_unit(bearings))
 
     # ----- placements ----------------------------------------------------------------------
     def start_positions(
