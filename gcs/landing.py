@@ -263,6 +263,7 @@ class StationPlanner:
                 np.add.at(count.ravel(), site.flat, 1)
                 np.add.at(flat_support, site.core, 1)
                 flat_demand[site.flat[count.ravel()[site.flat] >= REQUIRED_VIEWS]] = 0
+                pool.demand_shrank()
                 pool.drop_near(site.position, spacing)
                 self._stamp_spacing(crowded, site.position, spacing)
                 yield from pool.add(self._lattice(near, crowded, step), demand)
@@ -302,6 +303,8 @@ class _CandidatePool:
         self.heap: list[tuple[float, int]] = []
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
         self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
+        self._demand_version = 0  # bumped by demand_shrank
+        self._scored_at: dict[int, int] = {}  # candidate → demand version of its exact gain
 
     def add(self, cells: np.ndarray, demand: np.ndarray) -> Generator[None, None, None]:
         """Rank the new ``cells`` by their stencil gain, yielding after each batch."""
@@ -321,6 +324,10 @@ class _CandidatePool:
             for key, cells_seen, gain in zip(keys[batch].tolist(), seen, gains, strict=True):
                 self.flat[key] = cells_seen
                 heapq.heappush(self.heap, (-float(gain), key))
+
+    def demand_shrank(self) -> None:
+        """A site was added: every exact gain so far is only a bound now."""
+        self._demand_version += 1
 
     def centre(self, key: int) -> np.ndarray:
         return self.planner.belief.cell_centres(np.array([key // self.width, key % self.width]))
@@ -377,7 +384,8 @@ class _CandidatePool:
         self._score(unscored, demand)
         ranked = sorted((k for k in keys if k in self.flat), key=self.exact_bound.__getitem__)
         ranked.reverse()
-        fresh = set(unscored)
+        # Scored since demand last shrank: exact already (the picks of one step share them).
+        fresh = {k for k in ranked if self._scored_at.get(k) == self._demand_version}
         best_key, best_gain = None, 0
         for lo in range(0, len(ranked), EXACT_BATCH):
             if self.exact_bound.get(ranked[lo], 0) <= best_gain:
@@ -398,6 +406,7 @@ class _CandidatePool:
             np.stack([cells // self.width, cells % self.width], axis=1)
         )
         for key, gain in zip(keys, self.planner.exact_gains(centres, demand).tolist(), strict=True):
+            self._scored_at[key] = self._demand_version
             if gain > 0:
                 self.exact_bound[key] = gain
             else:
