@@ -23,7 +23,6 @@ import math
 
 import numpy as np
 import shapely
-from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -280,22 +279,23 @@ class PathGraph:
         node_of = np.full(passable.size, -1, dtype=np.intp)
         node_of[flat] = np.arange(flat.size)
         self.node_of = node_of
-        w = self.shape[1]
         unit_cost = np.ones(self.shape) if cost is None else np.asarray(cost, dtype=float)
         indptr, indices, lengths = kernels.grid_graph(
             np.ascontiguousarray(passable), node_of.reshape(self.shape), unit_cost, resolution
         )
         # Both directions stored, so dijkstra runs directed and does not symmetrise it per call.
         self.graph = csr_matrix((lengths, indices, indptr), shape=(flat.size, flat.size))
-        # Nearest passable cell of every cell: UAVs hugging a wall still get a path.
-        if flat.size:
-            _, (ny_, nx_) = ndimage.distance_transform_edt(~passable, return_indices=True)
-            self.snap = node_of[ny_ * w + nx_]
-        else:
-            self.snap = np.full(self.shape, -1, dtype=np.intp)
 
     def nodes_at(self, cells: np.ndarray) -> np.ndarray:
-        return self.snap[cells[:, 0], cells[:, 1]]
+        """Graph node of each cell (N, 2), or of its nearest passable cell: UAVs hugging a wall
+        still get a path. −1 where there is none."""
+        nearest = kernels.nearest_true(
+            self.passable, np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
+        )
+        nodes = np.full(len(nearest), -1, dtype=np.intp)
+        found = nearest[:, 0] >= 0
+        nodes[found] = self.node_of[nearest[found, 0] * self.shape[1] + nearest[found, 1]]
+        return nodes
 
     def distance(self, sources: np.ndarray) -> np.ndarray:
         """Geodesic distance (m) from the nearest True cell of ``sources``; inf if unreachable."""

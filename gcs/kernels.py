@@ -1019,3 +1019,38 @@ def frontier(
                 if 0 <= ty < h and 0 <= tx < w and traversable[ty, tx]:
                     out[ty, tx] = True
     return out
+
+
+@njit(cache=True)
+def nearest_true(mask: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """The True cell of ``mask`` nearest (Euclidean) each of ``cells`` (N, 2), itself if True;
+    on a tie the first in row-major order; (-1, -1) if ``mask`` has none.
+
+    Rings of growing chessboard radius k are searched until k² exceeds the best squared
+    distance found: every cell on ring k is at least k away.
+    """
+    h, w = mask.shape
+    out = np.full((cells.shape[0], 2), -1, dtype=np.int64)
+    for n in range(cells.shape[0]):
+        cy, cx = cells[n, 0], cells[n, 1]
+        if mask[cy, cx]:
+            out[n, 0], out[n, 1] = cy, cx
+            continue
+        best = -1
+        for k in range(1, max(h, w)):
+            if best >= 0 and k * k > best:
+                break
+            for y in range(max(cy - k, 0), min(cy + k + 1, h)):
+                ring_step = 1 if abs(y - cy) == k else 2 * k
+                for x in range(cx - k, cx + k + 1, ring_step):
+                    if x < 0 or x >= w or not mask[y, x]:
+                        continue
+                    d2 = (y - cy) ** 2 + (x - cx) ** 2
+                    if (
+                        best < 0
+                        or d2 < best
+                        or (d2 == best and (y < out[n, 0] or (y == out[n, 0] and x < out[n, 1])))
+                    ):
+                        best = d2
+                        out[n, 0], out[n, 1] = y, x
+    return out

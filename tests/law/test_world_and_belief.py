@@ -7,6 +7,8 @@ import textwrap
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gcs import kernels
 from gcs.belief import BeliefMap
@@ -409,3 +411,23 @@ def test_farthest_point_in_sight_is_the_last_clear_one(explored_small):
     expected = np.where(clear.any(axis=1), 3 - np.argmax(clear[:, ::-1], axis=1), 0)
     assert np.array_equal(picked, expected)
     assert len(set(picked.tolist())) == 4 and (~clear).any(axis=1).sum() > 10
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(2, 30), st.integers(2, 30), st.floats(0.0, 0.3), st.integers(0, 2**32 - 1))
+def test_nearest_true_cell_is_as_near_as_scipys(h, w, density, seed):
+    from scipy import ndimage
+
+    from gcs import kernels
+
+    rng = np.random.default_rng(seed)
+    mask = rng.random((h, w)) < density
+    cells = np.argwhere(np.ones((h, w), bool))
+    nearest = kernels.nearest_true(mask, cells)
+    if not mask.any():
+        assert np.all(nearest == -1)
+        return
+    assert mask[nearest[:, 0], nearest[:, 1]].all()
+    distance = ndimage.distance_transform_edt(~mask)
+    ours = np.hypot(*(nearest - cells).T)
+    assert ours == pytest.approx(distance[cells[:, 0], cells[:, 1]])
