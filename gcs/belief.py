@@ -173,6 +173,7 @@ class BeliefMap:
             return
         changes = kernels.mark_scans(
             self.free,
+            self.inside,
             self.occupied,
             self.surface,
             self.origin[0],

@@ -16,6 +16,7 @@ from numba import njit
 @njit(cache=True)
 def mark_scans(
     free: np.ndarray,
+    inside: np.ndarray,
     occupied: np.ndarray,
     surface: np.ndarray,
     origin_x: float,
@@ -34,13 +35,14 @@ def mark_scans(
 ) -> int:
     """Mark known-free cells, occupied cells and surface samples from scans; count changes.
 
+    A cell ``inside`` the area is free when its centre is nearer than the range of its sector
+    and of both neighbouring sectors (minus 5 cm). The hit of each sector marks its cell
+    occupied, and neighbouring hits closer than ``join_m`` are joined by a densely sampled
+    segment on the fine surface raster. A NaN range (sector unknown) frees nothing and hits
+    nothing.
+
     ``wall_cells`` (``wall_distance_at_centres``) is kept up to date in place: a new surface
     sample can only bring the cell centres within ``wall_cap`` of it closer to a surface.
-
-    A cell is free when its centre is nearer than the range of its sector and of both
-    neighbouring sectors (minus 5 cm). The hit of each sector marks its cell occupied, and
-    neighbouring hits closer than ``join_m`` are joined by a densely sampled segment on the
-    fine surface raster. A NaN range (sector unknown) frees nothing and hits nothing.
     """
     h, w = free.shape
     fh, fw = surface.shape
@@ -56,8 +58,8 @@ def mark_scans(
         for s in range(offsets.shape[0]):
             iy = cy + offsets[s, 0]
             ix = cx + offsets[s, 1]
-            if iy < 0 or ix < 0 or iy >= h or ix >= w or free[iy, ix]:
-                continue
+            if iy < 0 or ix < 0 or iy >= h or ix >= w or free[iy, ix] or not inside[iy, ix]:
+                continue  # known already, or outside the area: never of use
             rx = origin_x + (ix + 0.5) * resolution - px
             ry = origin_y + (iy + 0.5) * resolution - py
             dist = math.hypot(rx, ry)
