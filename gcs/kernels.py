@@ -1056,3 +1056,26 @@ def nearest_true(mask: np.ndarray, cells: np.ndarray) -> np.ndarray:
                         best = d2
                         out[n, 0], out[n, 1] = y, x
     return out
+
+
+@njit(cache=True)
+def nearest_obstacle_points(
+    positions: np.ndarray, ranges: np.ndarray, units: np.ndarray, groups: int, max_range: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The loop form of ``gcs.law.nearest_obstacle_points``: the first least range of each arc
+    (NaN counts as nothing seen), its point, and whether it is a hit."""
+    n, k = ranges.shape
+    per = k // groups
+    points = np.empty((n, groups, 2))
+    valid = np.empty((n, groups), dtype=np.bool_)
+    for m in range(n):
+        for g in range(groups):
+            best, at = np.inf, g * per
+            for j in range(g * per, (g + 1) * per):
+                r = ranges[m, j]
+                if r < best:  # False for NaN
+                    best, at = r, j
+            points[m, g, 0] = positions[m, 0] + best * units[at, 0]
+            points[m, g, 1] = positions[m, 1] + best * units[at, 1]
+            valid[m, g] = best < max_range - 1e-6
+    return points, valid

@@ -56,6 +56,7 @@ The sum is saturated at v_max and the change of velocity per step at a_max·dt.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -295,16 +296,18 @@ def nearest_obstacle_points(
     points (N, groups, 2) in the scenario frame and a validity mask (N, groups) (False where
     the arc saw nothing).
     """
-    n, k = ranges.shape
-    per = k // groups
-    arcs = np.where(np.isnan(ranges), np.inf, ranges)[:, : per * groups].reshape(n, groups, per)
-    best = np.argmin(arcs, axis=2)
-    dist = np.take_along_axis(arcs, best[..., None], axis=2)[..., 0]
-    sector = best + np.arange(groups)[None, :] * per
-    bearing = sector * (2 * np.pi / k)
-    unit = np.stack([np.sin(bearing), np.cos(bearing)], axis=-1)
-    points = scan_positions[:, None, :] + dist[..., None] * unit
-    return points, dist < max_range - 1e-6
+    ranges = np.ascontiguousarray(ranges, dtype=float)
+    return kernels.nearest_obstacle_points(
+        np.ascontiguousarray(scan_positions, dtype=float), ranges,
+        _sector_units(ranges.shape[1]), groups, max_range,
+    )  # fmt: skip
+
+
+@functools.cache
+def _sector_units(sectors: int) -> np.ndarray:
+    """Unit vectors (sectors, 2) of the scan sectors, clockwise from north."""
+    bearing = np.arange(sectors) * (2 * np.pi / sectors)
+    return np.stack([np.sin(bearing), np.cos(bearing)], axis=-1)
 
 
 # ----- composition -----------------------------------------------------------------------------

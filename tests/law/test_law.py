@@ -517,3 +517,25 @@ def test_chessboard_distance_is_scipys(h: int, w: int, density: float, seed: int
     solid[0, 0] = True  # scipy's transform needs a solid cell to measure to
     expected = ndimage.distance_transform_cdt(~solid, metric="chessboard")
     assert np.array_equal(kernels.chessboard_distance(solid), expected)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 4), st.integers(0, 2**32 - 1), st.floats(0.0, 0.6))
+def test_obstacle_points_are_the_array_form(n, seed, unknown):
+    """The compiled arc minimum against the array form: NaN sectors see nothing, the first
+    least range of each arc wins, an arc seeing nothing is not valid."""
+    rng = np.random.default_rng(seed)
+    ranges = rng.uniform(0.2, 9.0, (n, 72))
+    ranges[rng.random(ranges.shape) < unknown] = np.nan
+    ranges[rng.random(ranges.shape) < 0.2] = 8.0  # nothing there
+    positions = rng.uniform(0, 50, (n, 2))
+    pts, valid = law.nearest_obstacle_points(positions, ranges, 8.0)
+    arcs = np.where(np.isnan(ranges), np.inf, ranges).reshape(n, 8, 9)
+    best = np.argmin(arcs, axis=2)
+    dist = np.take_along_axis(arcs, best[..., None], axis=2)[..., 0]
+    bearing = (best + np.arange(8) * 9) * (2 * np.pi / 72)
+    expected = positions[:, None, :] + dist[..., None] * np.stack(
+        [np.sin(bearing), np.cos(bearing)], axis=-1
+    )
+    assert np.array_equal(valid, dist < 8.0 - 1e-6)
+    assert np.array_equal(pts[valid], expected[valid])
