@@ -298,12 +298,15 @@ class PathGraph:
         nodes[found] = self.node_of[nearest[found, 0] * self.shape[1] + nearest[found, 1]]
         return nodes
 
-    def distance(self, sources: np.ndarray) -> np.ndarray:
-        """Geodesic distance (m) from the nearest True cell of ``sources``; inf if unreachable."""
+    def distance(self, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
+        """Geodesic distance (m) from the nearest True cell of ``sources``; inf if unreachable
+        or farther than ``limit``."""
         src = self.node_of[np.flatnonzero(sources.ravel() & self.passable.ravel())]
         out = np.full(int(np.prod(self.shape)), np.inf)
         if src.size:
-            out[self.cells] = dijkstra(self.graph, directed=True, indices=src, min_only=True)
+            out[self.cells] = dijkstra(
+                self.graph, directed=True, indices=src, min_only=True, limit=limit
+            )
         return out.reshape(self.shape)
 
     def allocate(

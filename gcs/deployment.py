@@ -651,7 +651,10 @@ class DeploymentEngine:
         of it. A crowd thus fans out along the frontier instead of queueing for one point.
         """
         explorers = np.nonzero(self.code == CODE[Phase.EXPLORE])[0]
-        self.fields.explore = self._graph.distance(targets)
+        # Only UAVs within IDLE_REACH_M of a target follow this field (down it, so no farther).
+        self.fields.explore = self._graph.distance(
+            targets, limit=IDLE_REACH_M + self.belief.resolution
+        )
         self.paths.clear(explorers)
         pulled = explorers[self.traction[explorers]]
         sweeping = explorers[~self.traction[explorers]]
