@@ -61,6 +61,7 @@ class BeliefMap:
             grid.origin[1] - pad * grid.resolution,
         )
         self._origin_yx = np.array(self.origin[::-1])
+        self._origin_xy = np.array(self.origin)
         self._last_cell = np.array(self.shape) - 1
         centres = self.centres()
         self.inside = shapely.contains_xy(shapely.Polygon(area), centres[..., 0], centres[..., 1])
@@ -105,13 +106,8 @@ class BeliefMap:
         return np.minimum(cells, self._last_cell, out=cells)
 
     def cell_centres(self, cells: np.ndarray) -> np.ndarray:
-        return np.stack(
-            [
-                self.origin[0] + (cells[..., 1] + 0.5) * self.resolution,
-                self.origin[1] + (cells[..., 0] + 0.5) * self.resolution,
-            ],
-            axis=-1,
-        )
+        """(..., 2) x, y of the centres of padded cells (..., 2) [iy, ix]."""
+        return (np.asarray(cells)[..., ::-1] + 0.5) * self.resolution + self._origin_xy
 
     def interior(self, array: np.ndarray) -> np.ndarray:
         """The unpadded view (ny, nx) of a padded array."""
