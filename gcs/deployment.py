@@ -555,6 +555,7 @@ class DeploymentEngine:
         acting = near | stale  # the others fly on as they are
         idx, near, slow, stale = idx[acting], near[acting], slow[acting], stale[acting]
         goal_cells = self.belief.cells_of(self.goal[idx])  # a waiting UAV's goal is its site
+        committed = None  # support counts, fetched again whenever a site changes
         for uav, at_goal, still, old, cell in zip(idx, near, slow, stale, goal_cells, strict=True):
             phase = self.phase[uav]
             if phase is Phase.RETURN:
@@ -566,19 +567,23 @@ class DeploymentEngine:
             if phase is Phase.TRANSIT and at_goal:
                 self._enter(uav, Phase.WAIT)
             if self.phase[uav] is Phase.WAIT and at_goal and still:
-                committed = self.planner.count((SiteStatus.COMMITTED, SiteStatus.REGISTERED))
+                if committed is None:
+                    committed = self.planner.count((SiteStatus.COMMITTED, SiteStatus.REGISTERED))
                 if committed[cell[0], cell[1]] >= site.support_needed:
                     self.planner.place(site, positions[uav], SiteStatus.COMMITTED)
                     self._land(t, uav, commands, site=site.index)
+                    committed = None
                 elif site.index <= first_planned:
                     # Every station planned before it is down, yet it sees too few of them:
                     # give the site up; the planner covers its cells from what has landed.
                     self.log(t, "site_unsupported", uav, site=site.index)
                     self._release_site(uav)
                     self._enter(uav, Phase.EXPLORE)
+                    committed = None
             elif old:
                 self.log(t, "site_abandoned", uav, site=site.index)
                 self._release_site(uav)
+                committed = None
                 self._enter(uav, Phase.EXPLORE)
 
     # ----- periodic refresh: paths, exploration, planning ------------------------------------
