@@ -70,6 +70,7 @@ from vehicle_bridge import (
 )
 
 from . import rundir
+from .belief import PathGraph
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase
 from .fleet import FleetFile, VehicleEntry
 from .scenario import Mission
@@ -243,10 +244,11 @@ def _engine_process_init(mission: Mission, start: np.ndarray, parent: int) -> No
 
 
 def _warm_up(mission: Mission, start: np.ndarray) -> None:
-    """Two ticks of a throwaway engine, with a scan and a sight line.
+    """Two ticks of a throwaway engine, with a scan, a sight line, site gains and a path.
 
-    The first call of each compiled kernel in a fresh process loads it (about 1 s in all),
-    which would make the first live ticks late; this pays it before take-off.
+    The first call of each compiled kernel in a fresh process loads it (about 1 s in all), or
+    compiles it on a fresh machine; either would make live ticks late. This pays for every
+    kernel the engine uses before take-off.
     """
     engine = DeploymentEngine(mission, start)
     n, sensor = len(start), mission.sensor
@@ -254,7 +256,13 @@ def _warm_up(mission: Mission, start: np.ndarray) -> None:
     dt = 0.1  # a 10 Hz tick; any will do
     for t in (0.0, dt):
         engine.step(t, start, np.zeros_like(start), dt)
-    engine.belief.line_of_sight(start[:1], start[-1:])
+    belief = engine.belief
+    belief.line_of_sight(start[:1], start[-1:])
+    demand = belief.known_free.astype(np.int8)
+    engine.planner.views(start[:1], demand)
+    engine.planner.exact_gains(start[:1], demand)
+    corridor = PathGraph(np.ones((3, 3), dtype=bool), belief.resolution)
+    corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])
 
 
 def _engine_first_three() -> list[int]:

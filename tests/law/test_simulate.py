@@ -155,3 +155,46 @@ def test_simulate_command_rejects_bad_input_clearly(args, message):
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+WARM_UP_CHECK = """
+import json
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from gcs import kernels
+from gcs.mission import _warm_up
+from gcs.scenario import load_scenario
+from gcs.simulate import simulate
+from sim_vehicle.world import load_world
+
+def signatures():
+    return {
+        name: len(kernel.signatures)
+        for name in dir(kernels)
+        if isinstance(kernel := getattr(kernels, name), CPUDispatcher)
+    }
+
+world = load_world("small")
+_, mission = load_scenario("small")
+_warm_up(mission, world.start_positions(world.spec.uavs, np.random.default_rng(1)))
+warmed = signatures()
+simulate(world, seed=1)
+print(json.dumps({"warmed": warmed, "after": signatures()}))
+"""
+
+
+def test_engine_warm_up_loads_every_kernel_a_deployment_uses():
+    """In a fresh process, the live engine's warm-up compiles (or loads) every kernel, with
+    the signature a whole deployment then uses: none is compiled mid-flight."""
+    proc = subprocess.run(
+        [module_command("json")[0], "-c", WARM_UP_CHECK],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=subprocess_env(),
+    )
+    assert proc.returncode == 0, proc.stderr
+    found = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert found["after"] == found["warmed"]
+    used = {name: count for name, count in found["after"].items() if count}
+    assert len(used) >= 10 and all(count == 1 for count in used.values()), used
