@@ -123,15 +123,18 @@ def _segment_clear(
     length = math.hypot(dx, dy)
     if length == 0.0:
         return True
+    # In raster cells from here on: one multiply a step instead of two divides.
     ux, uy = dx / length, dy / length
+    fx, fy = (ax - origin_x) / fine_res, (ay - origin_y) / fine_res
+    cells = length / fine_res
     t = 0.0
-    while t < length:
-        ix = min(max(int((ax + t * ux - origin_x) / fine_res), 0), w - 1)
-        iy = min(max(int((ay + t * uy - origin_y) / fine_res), 0), h - 1)
+    while t < cells:
+        ix = min(max(int(fx + t * ux), 0), w - 1)
+        iy = min(max(int(fy + t * uy), 0), h - 1)
         room = clearance[iy, ix]
         if room == 0:
             return False
-        t += max(room - 1, 0.5) * fine_res
+        t += max(room - 1, 0.5)
     return True
 
 
