@@ -3,7 +3,8 @@
 The tick is one ``DeploymentEngine.step`` without the once-a-second map refresh and planning
 (those are timed apart): sensing and coverage (eq. 4–10), traction, repulsion, alignment,
 shill terms, the braking filter and the phase changes, for every UAV. Targets: median ≤ 5 ms
-at N = 78, ≤ 50 ms at N = 1000, and the headless ``paper`` run ≥ 50× real time. A reference
+at N = 78, ≤ 50 ms at N = 1000, and the headless ``paper`` run ≥ 50× real time (the median
+of five seeds, each the whole run from take-off to the last landing). A reference
 (a 1e6-element sort) is timed in the same run, so figures can be compared across machines as
 ratios.
 """
@@ -19,6 +20,8 @@ from gcs.deployment import DeploymentEngine
 from gcs.scenario import mission_of
 from gcs.simulate import simulate
 from sim_vehicle.world import World, load_world
+
+HEADLESS_SEEDS = (1, 2, 3, 4, 5)  # one after another in this process
 
 
 def _reference_ms() -> float:
@@ -71,9 +74,13 @@ def run() -> dict[str, object]:
     start = time.perf_counter()
     engine._refresh(6.0, positions)
     refresh_1000 = 1e3 * (time.perf_counter() - start)
-    cpu = time.process_time()
-    summary = simulate(paper, seed=1).summary
-    cpu = time.process_time() - cpu
+    runs = []
+    for seed in HEADLESS_SEEDS:
+        cpu = time.process_time()
+        summary = simulate(paper, seed=seed).summary
+        runs.append((summary, time.process_time() - cpu))
+    factors = sorted(s["realtime_factor"] for s, _ in runs)
+    simulated = sum(s["simulated_time_s"] for s, _ in runs)
     return {
         "reference sort of 1e6 floats (ms)": reference,
         "law tick N=78, median (ms)  [target <= 5]": tick_78,
@@ -81,11 +88,12 @@ def run() -> dict[str, object]:
         "law tick N=1000, median (ms)  [target <= 50]": tick_1000,
         "law tick N=1000 / reference": tick_1000 / reference,
         "map refresh + allocation N=1000 (ms)": refresh_1000,
-        "paper run: simulated time (s)": summary["simulated_time_s"],
-        "paper run: wall time (s)": summary["wall_time_s"],
-        "paper run: realtime factor (wall)  [target >= 50]": summary["realtime_factor"],
-        "paper run: realtime factor (CPU)": summary["simulated_time_s"] / cpu,
-        "paper run: completion (s), stations": (
-            f"{summary['completion_time_s']}, {summary['base_stations']}"
+        "paper runs, seeds 1-5: simulated time (s)": simulated,
+        "paper runs: wall time (s)": sum(s["wall_time_s"] for s, _ in runs),
+        "paper runs: realtime factor (wall), median  [target >= 50]": statistics.median(factors),
+        "paper runs: realtime factor (wall), min": factors[0],
+        "paper runs: realtime factor (CPU)": simulated / sum(cpu for _, cpu in runs),
+        "paper runs: completion (s), stations": ", ".join(
+            f"{s['completion_time_s']}/{s['base_stations']}" for s, _ in runs
         ),
     }
