@@ -40,7 +40,7 @@ KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED = 4.0, 0.6  # oncoming UAVs this close: sid
 STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a new path
 # A plan is spread over ticks: a 78-site plan at once is a 1-2 s tick, and a live fleet flies
 # on stale setpoints meanwhile. A step (a pick, VIEW_BATCH candidates ranked, PATHS_PER_STEP
-# path fields) costs up to ~10 ms on the paper floor.
+# path fields) costs a few ms on the paper floor, 20 ms at most.
 PLAN_STEPS_PER_TICK = 3
 PATHS_PER_STEP = 3
 

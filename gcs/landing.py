@@ -41,7 +41,7 @@ from .visibility import DiscStencil
 REQUIRED_VIEWS = 3
 EXACT_SHORTLIST = 4  # candidates scored exactly per pick, best by the stencil ranking
 EXACT_BATCH = 16  # candidates rescored together in the exact ranking
-VIEW_BATCH = 96  # candidates ranked by stencil views per plan step (~8 ms on the paper floor)
+VIEW_BATCH = 96  # candidates ranked by stencil views per plan step (~2 ms on the paper floor)
 CLOSE_SPACING_M = 2.0  # closest two sites may be: two UAVs hovering there must not push apart
 LOCALISABLE_PREMIUM = 3.0  # a less supported site must gain this many times more to be taken
 
