@@ -38,7 +38,7 @@ WALL_COST, WALL_COST_RANGE_M = 3.0, 1.5  # moves next to a wall cost up to 4× t
 IDLE_REACH_M = 15.0  # UAVs without a target of their own go no farther for work than this
 KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED = 4.0, 0.6  # oncoming UAVs this close: sidestep, m/s
 STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a new path
-# A plan is spread over ticks: a 78-site plan at once is a 1-2 s tick, and a live fleet flies
+# A plan is spread over ticks: a 78-site plan at once is a half-second tick, and a live fleet flies
 # on stale setpoints meanwhile. A step (a pick, VIEW_BATCH candidates ranked, PATHS_PER_STEP
 # path fields) costs a few ms on the paper floor, 20 ms at most.
 PLAN_STEPS_PER_TICK = 3
