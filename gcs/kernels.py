@@ -1082,3 +1082,13 @@ def nearest_obstacle_points(
             points[m, g, 1] = positions[m, 1] + best * units[at, 1]
             valid[m, g] = best < max_range - 1e-6
     return points, valid
+
+
+@njit(cache=True)
+def count_nonzero_at(values: np.ndarray, at: np.ndarray) -> int:
+    """``np.count_nonzero(values[at])`` without the gathered copy."""
+    count = 0
+    for k in at:
+        if values[k]:
+            count += 1
+    return count

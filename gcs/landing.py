@@ -144,6 +144,16 @@ class StationPlanner:
             b.resolution, demand, b.cells_of(positions), positions, self._offsets, self.radius,
         )  # fmt: skip
 
+    def warm_up(self, positions: np.ndarray) -> None:
+        """Rank and score candidates at ``positions`` (M, 2) on the current map, and keep
+        nothing: the first call of each compiled kernel loads or compiles it."""
+        demand = self.belief.known_free.astype(np.int8)
+        pool = _CandidatePool(self)
+        support = np.full(demand.size, REQUIRED_VIEWS, dtype=np.int32)
+        for _ in pool.add(self.belief.cells_of(positions), demand, support):
+            pass
+        pool.best(demand, EXACT_SHORTLIST, support, REQUIRED_VIEWS)
+
     # ----- bookkeeping -----------------------------------------------------------------------
     def count(self, statuses: tuple[SiteStatus, ...], core: bool = False) -> np.ndarray:
         """Number of stations with one of ``statuses`` that see (or support) each padded cell.
@@ -251,7 +261,7 @@ class StationPlanner:
             gap = ndimage.distance_transform_edt(demand == 0) * self.belief.resolution
             near = where & (gap <= self.radius)
             pool = _CandidatePool(self)
-            yield from pool.add(self._lattice(near, crowded, step), demand)
+            yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
             while len(new) < max_sites and flat_demand.any():
                 choice = self._pick(pool, demand, flat_support)
                 if choice is None:
@@ -262,11 +272,12 @@ class StationPlanner:
                 new.append(site)
                 np.add.at(count.ravel(), site.flat, 1)
                 np.add.at(flat_support, site.core, 1)
+                pool.supported(site.core, flat_support)
                 flat_demand[site.flat[count.ravel()[site.flat] >= REQUIRED_VIEWS]] = 0
                 pool.demand_shrank()
                 pool.drop_near(site.position, spacing)
                 self._stamp_spacing(crowded, site.position, spacing)
-                yield from pool.add(self._lattice(near, crowded, step), demand)
+                yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
                 yield
             if len(new) >= max_sites or not flat_demand.any():
                 break
@@ -293,20 +304,25 @@ class _CandidatePool:
     """Candidates with stencil views, ranked lazily by stencil gain (a max-heap of stale gains).
 
     Stale gains only overestimate (demand only shrinks), so popping until a refreshed gain
-    still tops the heap yields the current stencil ranking without rescoring everyone.
+    still tops the heap yields the current stencil ranking without rescoring everyone. Heap k
+    holds the candidates with at least k supporters (k = 0..3; support only grows), so a pick
+    asking for k supporters never pops past a candidate without them.
     """
 
     def __init__(self, planner: StationPlanner) -> None:
         self.planner = planner
         self.width = planner.belief.shape[1]
         self.flat: dict[int, np.ndarray] = {}  # candidate cell (flat index) → seen cells
-        self.heap: list[tuple[float, int]] = []
+        self.heaps: list[list[tuple[float, int]]] = [[] for _ in range(REQUIRED_VIEWS + 1)]
+        self.level: dict[int, int] = {}  # candidate → the last heap it is in
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
         self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
         self._demand_version = 0  # bumped by demand_shrank
         self._scored_at: dict[int, int] = {}  # candidate → demand version of its exact gain
 
-    def add(self, cells: np.ndarray, demand: np.ndarray) -> Generator[None, None, None]:
+    def add(
+        self, cells: np.ndarray, demand: np.ndarray, support: np.ndarray
+    ) -> Generator[None, None, None]:
         """Rank the new ``cells`` by their stencil gain, yielding after each batch."""
         keys = cells[:, 0] * self.width + cells[:, 1]
         fresh = np.array(
@@ -321,9 +337,24 @@ class _CandidatePool:
             batch = slice(lo, lo + VIEW_BATCH)
             centres = self.planner.belief.cell_centres(cells[batch])
             seen, gains = self.planner.views(centres, demand)
-            for key, cells_seen, gain in zip(keys[batch].tolist(), seen, gains, strict=True):
+            levels = np.minimum(support[keys[batch]], REQUIRED_VIEWS).tolist()
+            for key, cells_seen, gain, level in zip(
+                keys[batch].tolist(), seen, gains, levels, strict=True
+            ):
                 self.flat[key] = cells_seen
-                heapq.heappush(self.heap, (-float(gain), key))
+                self.level[key] = level
+                for heap in self.heaps[: level + 1]:
+                    heapq.heappush(heap, (-float(gain), key))
+
+    def supported(self, cells: np.ndarray, support: np.ndarray) -> None:
+        """``support`` rose on flat ``cells``: the candidates there join the heaps they now
+        qualify for, their cells seen bounding their gain until it is refreshed."""
+        for key in cells.tolist():
+            level = self.level.get(key, REQUIRED_VIEWS)
+            if level < REQUIRED_VIEWS and key in self.flat:
+                self.level[key] = min(int(support[key]), REQUIRED_VIEWS)
+                for heap in self.heaps[level + 1 : self.level[key] + 1]:
+                    heapq.heappush(heap, (-float(len(self.flat[key])), key))
 
     def demand_shrank(self) -> None:
         """A site was added: every exact gain so far is only a bound now."""
@@ -347,18 +378,15 @@ class _CandidatePool:
         """Best exact gain among the stencil's top ``shortlist`` candidates that have
         ``needed`` supporters; None when none of them gains."""
         flat_demand = demand.ravel()
+        heap = self.heaps[needed]
         top: list[tuple[float, int]] = []
-        passed: list[tuple[float, int]] = []  # live candidates without the support asked for
-        while self.heap and len(top) < shortlist:
-            stale, key = heapq.heappop(self.heap)
+        while heap and len(top) < shortlist:
+            key = heapq.heappop(heap)[1]
             if key not in self.flat:
                 continue
-            if support[key] < needed:
-                passed.append((stale, key))
-                continue
-            gain = float(np.count_nonzero(flat_demand[self.flat[key]]))
-            if self.heap and self.heap[0][0] < -gain:
-                heapq.heappush(self.heap, (-gain, key))  # fell behind: requeue, try again
+            gain = float(kernels.count_nonzero_at(flat_demand, self.flat[key]))
+            if heap and heap[0][0] < -gain:
+                heapq.heappush(heap, (-gain, key))  # fell behind: requeue, try again
                 continue
             top.append((gain, key))
         best = self._best_exact([key for _, key in top], demand)
@@ -368,9 +396,7 @@ class _CandidatePool:
             best = self._best_exact([k for k in self.flat if support[k] >= needed], demand)
         for gain, key in top:  # back into the ranking
             if key in self.flat:
-                heapq.heappush(self.heap, (-gain, key))
-        for entry in passed:
-            heapq.heappush(self.heap, entry)
+                heapq.heappush(heap, (-gain, key))
         return best
 
     def _best_exact(self, keys: list[int], demand: np.ndarray) -> tuple[np.ndarray, int] | None:

@@ -258,9 +258,7 @@ def _warm_up(mission: Mission, start: np.ndarray) -> None:
         engine.step(t, start, np.zeros_like(start), dt)
     belief = engine.belief
     belief.line_of_sight(start[:1], start[-1:])
-    demand = belief.known_free.astype(np.int8)
-    engine.planner.views(start[:1], demand)
-    engine.planner.exact_gains(start[:1], demand)
+    engine.planner.warm_up(start[:2])
     corridor = PathGraph(np.ones((3, 3), dtype=bool), belief.resolution)
     corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])
 
