@@ -314,7 +314,8 @@ class _CandidatePool:
         self.width = planner.belief.shape[1]
         self.flat: dict[int, np.ndarray] = {}  # candidate cell (flat index) → seen cells
         self.heaps: list[list[tuple[float, int]]] = [[] for _ in range(REQUIRED_VIEWS + 1)]
-        self.level: dict[int, int] = {}  # candidate → the last heap it is in
+        # The last heap each cell's candidate is in; REQUIRED_VIEWS where there is none to move.
+        self.level = np.full(planner.belief.shape[0] * self.width, REQUIRED_VIEWS, dtype=np.int8)
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
         self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
         self._demand_version = 0  # bumped by demand_shrank
@@ -349,11 +350,14 @@ class _CandidatePool:
     def supported(self, cells: np.ndarray, support: np.ndarray) -> None:
         """``support`` rose on flat ``cells``: the candidates there join the heaps they now
         qualify for, their cells seen bounding their gain until it is refreshed."""
-        for key in cells.tolist():
-            level = self.level.get(key, REQUIRED_VIEWS)
-            if level < REQUIRED_VIEWS and key in self.flat:
-                self.level[key] = min(int(support[key]), REQUIRED_VIEWS)
-                for heap in self.heaps[level + 1 : self.level[key] + 1]:
+        now = np.minimum(support[cells], REQUIRED_VIEWS).astype(np.int8)
+        rose = now > self.level[cells]
+        for key, old, new in zip(
+            cells[rose].tolist(), self.level[cells[rose]].tolist(), now[rose].tolist(), strict=True
+        ):
+            self.level[key] = new
+            if key in self.flat:
+                for heap in self.heaps[old + 1 : new + 1]:
                     heapq.heappush(heap, (-float(len(self.flat[key])), key))
 
     def demand_shrank(self) -> None:
