@@ -876,3 +876,22 @@ class DeploymentEngine:
 
 def _floats(values: np.ndarray) -> list[float]:
     return [round(float(v), 3) for v in values]
+
+
+def warm_up(mission: Mission, start: np.ndarray) -> None:
+    """Two ticks of a throwaway engine, with a scan, a sight line, site gains and a path.
+
+    The first call of each compiled kernel in a fresh process loads it (about 0.3 s in all),
+    or compiles it on a fresh machine; either would make live ticks late, and would count in
+    a headless run's wall time. This pays for every kernel the engine uses, beforehand.
+    """
+    engine = DeploymentEngine(mission, start)
+    n, sensor = len(start), mission.sensor
+    engine.observe_scans(np.arange(n), start, np.full((n, sensor.sectors), sensor.max_range_m))
+    dt = 0.1  # a 10 Hz tick; any will do
+    for t in (0.0, dt):
+        engine.step(t, start, np.zeros_like(start), dt)
+    engine.belief.line_of_sight(start[:1], start[-1:])
+    engine.planner.warm_up(start[:2])
+    corridor = PathGraph(np.ones((3, 3), dtype=bool), engine.belief.resolution)
+    corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])

@@ -70,8 +70,7 @@ from vehicle_bridge import (
 )
 
 from . import rundir
-from .belief import PathGraph
-from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase
+from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
 from .fleet import FleetFile, VehicleEntry
 from .scenario import Mission
 from .tags import TagPositioning, UwbFeed
@@ -239,28 +238,8 @@ def _engine_process_init(mission: Mission, start: np.ndarray, parent: int) -> No
         os._exit(0)
 
     threading.Thread(target=watch_parent, daemon=True, name="parent watch").start()
-    _warm_up(mission, start)
+    warm_up(mission, start)
     _WORKER = EngineWorker(DeploymentEngine(mission, start))
-
-
-def _warm_up(mission: Mission, start: np.ndarray) -> None:
-    """Two ticks of a throwaway engine, with a scan, a sight line, site gains and a path.
-
-    The first call of each compiled kernel in a fresh process loads it (about 1 s in all), or
-    compiles it on a fresh machine; either would make live ticks late. This pays for every
-    kernel the engine uses before take-off.
-    """
-    engine = DeploymentEngine(mission, start)
-    n, sensor = len(start), mission.sensor
-    engine.observe_scans(np.arange(n), start, np.full((n, sensor.sectors), sensor.max_range_m))
-    dt = 0.1  # a 10 Hz tick; any will do
-    for t in (0.0, dt):
-        engine.step(t, start, np.zeros_like(start), dt)
-    belief = engine.belief
-    belief.line_of_sight(start[:1], start[-1:])
-    engine.planner.warm_up(start[:2])
-    corridor = PathGraph(np.ones((3, 3), dtype=bool), belief.resolution)
-    corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])
 
 
 def _engine_first_three() -> list[int]:

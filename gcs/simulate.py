@@ -20,7 +20,7 @@ from sim_vehicle.kernels import close_pairs
 from sim_vehicle.world import World
 
 from . import metrics
-from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases
+from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
 from .scenario import Mission, mission_of
 
 DT = 0.1  # s: the law and setpoint rate, 10 Hz as over MAVLink
@@ -54,13 +54,18 @@ def simulate(
     mission: Mission | None = None,
     progress: Callable[[float, float], None] | None = None,
 ) -> SimulationResult:
-    """Run one deployment to completion (or the scenario's time limit)."""
-    wall_start = time.perf_counter()
+    """Run one deployment to completion (or the scenario's time limit).
+
+    The wall time counts from the engine's creation, once its compiled kernels are loaded.
+    """
     mission = mission or mission_of(world)
     spec = world.spec
     n = uavs or spec.uavs
     rng = np.random.default_rng(seed)
     start = world.start_positions(n, rng)
+    warm_up_start = time.perf_counter()
+    warm_up(mission, start)
+    wall_start = time.perf_counter()
     altitude = spec.vehicle.takeoff_altitude_m
     pos = np.column_stack([start, np.full(n, altitude)])
     heading = rng.uniform(0, 2 * math.pi, n)
@@ -179,6 +184,7 @@ def simulate(
         "relay_edges": len(metrics.relay_edges(world, stations, mission.law.relay_distance_m)),
         "simulated_time_s": round(t, 2),
         "wall_time_s": round(wall, 3),
+        "warm_up_s": round(wall_start - warm_up_start, 3),
         "realtime_factor": round(t / wall, 1),
     }
     return SimulationResult(summary, stations, snapshots, np.array(trajectory), engine)

@@ -162,7 +162,7 @@ import json
 import numpy as np
 from numba.core.registry import CPUDispatcher
 from gcs import kernels
-from gcs.mission import _warm_up
+from gcs.deployment import warm_up
 from gcs.scenario import load_scenario
 from gcs.simulate import simulate
 from sim_vehicle.world import load_world
@@ -176,7 +176,7 @@ def signatures():
 
 world = load_world("small")
 _, mission = load_scenario("small")
-_warm_up(mission, world.start_positions(world.spec.uavs, np.random.default_rng(1)))
+warm_up(mission, world.start_positions(world.spec.uavs, np.random.default_rng(1)))
 warmed = signatures()
 simulate(world, seed=1)
 print(json.dumps({"warmed": warmed, "after": signatures()}))
