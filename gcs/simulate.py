@@ -63,7 +63,6 @@ def simulate(
     n = uavs or spec.uavs
     rng = np.random.default_rng(seed)
     start = world.start_positions(n, rng)
-    warm_up_start = time.perf_counter()
     warm_up(mission, start)
     wall_start = time.perf_counter()
     altitude = spec.vehicle.takeoff_altitude_m
@@ -184,7 +183,6 @@ def simulate(
         "relay_edges": len(metrics.relay_edges(world, stations, mission.law.relay_distance_m)),
         "simulated_time_s": round(t, 2),
         "wall_time_s": round(wall, 3),
-        "warm_up_s": round(wall_start - warm_up_start, 3),
         "realtime_factor": round(t / wall, 1),
     }
     return SimulationResult(summary, stations, snapshots, np.array(trajectory), engine)
