@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import socket
 import sys
 from pathlib import Path
@@ -24,8 +25,32 @@ def subprocess_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def _ephemeral_low() -> int:
+    """The first port the OS hands out to sockets that bind none (Linux's default if unknown)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+_PORTS = random.Random()  # seeded per process: xdist workers pick apart
+
+
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    """A port on 127.0.0.1 that is free right now."""
+    """A port on 127.0.0.1 that is free right now, below the ephemeral range.
+
+    A port the OS picked (bind to 0) can be handed out again, to any process's outgoing
+    socket, before the test binds it; a port below that range never is.
+    """
+    low, high = 20000, _ephemeral_low() - 64  # room for a run of consecutive ports
+    for _ in range(200 if high > low else 0):
+        port = _PORTS.randrange(low, high)
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
