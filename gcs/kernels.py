@@ -3,6 +3,12 @@
 Each kernel is a pure function of arrays, the loop form of an operation whose vectorised numpy
 form would allocate (rays × samples) or (scans × cells) temporaries on every call. The callers
 in :mod:`gcs.belief` document what they compute; these only say how.
+
+The sight and sensing kernels (``sense_and_pull``, ``exact_gains``, ``station_views``,
+``stencil_views``) split their work over numba's threads: each task writes its own slots and
+the results are gathered in the serial order, so they return what one thread would, to the
+last bit. The engine calls them from one thread only (numba's default thread pool is not for
+concurrent callers).
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True)
@@ -179,7 +185,7 @@ def farthest_in_sight(
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def exact_gains(
     clearance: np.ndarray,
     origin_x: float,
@@ -198,11 +204,17 @@ def exact_gains(
     the padded (H, W) grid; cells off the grid are skipped.
     """
     h, w = demand.shape
-    gains = np.zeros(positions.shape[0], dtype=np.int64)
+    n, n_off = positions.shape[0], offsets.shape[0]
+    gains = np.zeros(n, dtype=np.int64)
     r2 = radius * radius
-    for m in range(positions.shape[0]):
+    # One task per (position, slice of the stencil): a pick scores only a few positions.
+    slices = 8
+    counts = np.zeros(n * slices, dtype=np.int64)
+    for task in prange(n * slices):
+        m, part = task // slices, task % slices
         px, py = positions[m, 0], positions[m, 1]
-        for s in range(offsets.shape[0]):
+        count = 0
+        for s in range(part, n_off, slices):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
             if iy < 0 or ix < 0 or iy >= h or ix >= w or demand[iy, ix] == 0:
@@ -212,11 +224,14 @@ def exact_gains(
             if (ex - px) ** 2 + (ey - py) ** 2 > r2:
                 continue
             if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
-                gains[m] += 1
+                count += 1
+        counts[task] = count
+    for task in range(n * slices):
+        gains[task // slices] += counts[task]
     return gains
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def station_views(
     clearance: np.ndarray,
     origin_x: float,
@@ -237,14 +252,13 @@ def station_views(
     """
     n, n_off = positions.shape[0], offsets.shape[0]
     width = known_free.shape[1]
-    seen = np.empty(n * n_off, dtype=np.int64)
-    core = np.empty(n * n_off, dtype=np.int64)
-    seen_starts = np.zeros(n + 1, dtype=np.int64)
-    core_starts = np.zeros(n + 1, dtype=np.int64)
-    n_seen = n_core = 0
-    for m in range(n):
+    # 0 unseen, 1 seen, 2 seen and supported; judged in parallel, gathered in stencil order.
+    view = np.zeros((n, n_off), dtype=np.int8)
+    slices = 8
+    for task in prange(n * slices):
+        m, part = task // slices, task % slices
         px, py = positions[m, 0], positions[m, 1]
-        for s in range(n_off):
+        for s in range(part, n_off, slices):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
             if not known_free[iy, ix]:
@@ -256,8 +270,7 @@ def station_views(
                 continue
             if not _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
                 continue
-            seen[n_seen] = iy * width + ix
-            n_seen += 1
+            view[m, s] = 1
             if dist > core_radius:
                 continue
             d = max(dist, 1e-9)
@@ -267,14 +280,28 @@ def station_views(
             ) and _segment_clear(
                 clearance, origin_x, origin_y, fine_res, px - sx, py - sy, ex - sx, ey - sy
             ):
-                core[n_core] = iy * width + ix
+                view[m, s] = 2
+    seen = np.empty(n * n_off, dtype=np.int64)
+    core = np.empty(n * n_off, dtype=np.int64)
+    seen_starts = np.zeros(n + 1, dtype=np.int64)
+    core_starts = np.zeros(n + 1, dtype=np.int64)
+    n_seen = n_core = 0
+    for m in range(n):
+        for s in range(n_off):
+            if view[m, s] == 0:
+                continue
+            cell = (cells[m, 0] + offsets[s, 0]) * width + cells[m, 1] + offsets[s, 1]
+            seen[n_seen] = cell
+            n_seen += 1
+            if view[m, s] == 2:
+                core[n_core] = cell
                 n_core += 1
         seen_starts[m + 1] = n_seen
         core_starts[m + 1] = n_core
     return seen[:n_seen], seen_starts, core[:n_core], core_starts
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def stencil_views(
     opaque: np.ndarray,
     known_free: np.ndarray,
@@ -298,13 +325,13 @@ def stencil_views(
     n, n_off = cells.shape[0], offsets.shape[0]
     width = opaque.shape[1]
     r2 = radius * radius
-    flat_seen = np.empty(n * n_off, dtype=np.int64)
-    starts = np.zeros(n + 1, dtype=np.int64)
+    seen_at = np.empty((n, n_off), dtype=np.int64)  # each position's run, gathered after
+    counts = np.zeros(n, dtype=np.int64)
     gains = np.zeros(n, dtype=np.int64)
-    through = np.zeros(n_off, dtype=np.bool_)
-    count = 0
-    for m in range(n):
+    for m in prange(n):
+        through = np.zeros(n_off, dtype=np.bool_)
         px, py = positions[m, 0], positions[m, 1]
+        count = gain = 0
         for s in range(n_off):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
@@ -316,12 +343,19 @@ def stencil_views(
             dy = origin_y + (iy + 0.5) * resolution - py
             if dx * dx + dy * dy > r2:
                 continue
-            flat_seen[count] = iy * width + ix
+            seen_at[m, count] = iy * width + ix
             count += 1
             if demand[iy, ix] > 0:
-                gains[m] += 1
-        starts[m + 1] = count
-    return flat_seen[:count], starts, gains
+                gain += 1
+        counts[m] = count
+        gains[m] = gain
+    starts = np.zeros(n + 1, dtype=np.int64)
+    for m in range(n):
+        starts[m + 1] = starts[m] + counts[m]
+    flat_seen = np.empty(starts[n], dtype=np.int64)
+    for m in range(n):
+        flat_seen[starts[m] : starts[m + 1]] = seen_at[m, : counts[m]]
+    return flat_seen, starts, gains
 
 
 @njit(cache=True)
@@ -375,7 +409,7 @@ def relax_closing_speeds(
         v += dv
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def sense_and_pull(
     gamma: np.ndarray,
     opaque: np.ndarray,
@@ -431,12 +465,15 @@ def sense_and_pull(
     g_scale = peak / (r2 * r2)
     cell_area = resolution * resolution
     out = np.zeros((n_uav, 2))
-    through = np.zeros(n_off, dtype=np.bool_)
-    added_idx = np.empty(n_uav * n_off, dtype=np.int64)
-    added_val = np.empty(n_uav * n_off)
-    count = 0
+    # Each UAV's additions in its own run, applied in UAV order after: the same sums as one
+    # UAV after another.
+    added_idx = np.empty((n_uav, n_off), dtype=np.int64)
+    added_val = np.empty((n_uav, n_off))
+    added = np.zeros(n_uav, dtype=np.int64)
     width = gamma.shape[1]
-    for a in range(n_uav):
+    for a in prange(n_uav):
+        through = np.zeros(n_off, dtype=np.bool_)
+        count = 0
         cy, cx = cells[a, 0], cells[a, 1]
         px, py = positions[a, 0], positions[a, 1]
         vx = 0.0
@@ -454,8 +491,8 @@ def sense_and_pull(
             if d2 > r2:
                 continue
             if accumulate:
-                added_idx[count] = iy * width + ix
-                added_val[count] = dt * g_scale * (d2 - r2) * (d2 - r2)
+                added_idx[a, count] = iy * width + ix
+                added_val[a, count] = dt * g_scale * (d2 - r2) * (d2 - r2)
                 count += 1
             if not pulls[a]:
                 continue
@@ -469,9 +506,11 @@ def sense_and_pull(
             vy += f * dy
         out[a, 0] = k_c * cell_area * vx
         out[a, 1] = k_c * cell_area * vy
+        added[a] = count
     flat = gamma.reshape(-1)
-    for k in range(count):
-        flat[added_idx[k]] += added_val[k]
+    for a in range(n_uav):
+        for k in range(added[a]):
+            flat[added_idx[a, k]] += added_val[a, k]
     return out
 
 
@@ -623,6 +662,77 @@ def descend(
 # candidates (P, 2) of one wide neighbour query with their ``distance`` (P,) from
 # ``pair_distances``; each kernel keeps the pairs nearer than its own cutoff, as
 # ``gcs.law.neighbour_pairs`` does with ``candidates``.
+
+
+@njit(cache=True)
+def close_pairs(positions: np.ndarray, cutoff: float) -> np.ndarray:
+    """Pairs (P, 2) i < j with ‖q_i − q_j‖ ≤ ``cutoff``, sorted by i then j.
+
+    The within-distance rule of scipy's ``cKDTree.query_pairs``, by a cell list: points are
+    binned into squares of side ≥ cutoff, so each one's neighbours lie in the 3 × 3 squares
+    around it. Rows with a non-finite coordinate pair with nothing.
+    """
+    n = positions.shape[0]
+    finite = np.zeros(n, dtype=np.bool_)
+    lo_x = lo_y = np.inf
+    hi_x = hi_y = -np.inf
+    for i in range(n):
+        x, y = positions[i, 0], positions[i, 1]
+        if math.isfinite(x) and math.isfinite(y):
+            finite[i] = True
+            lo_x, lo_y = min(lo_x, x), min(lo_y, y)
+            hi_x, hi_y = max(hi_x, x), max(hi_y, y)
+    if not math.isfinite(lo_x) or not cutoff >= 0.0:
+        return np.zeros((0, 2), dtype=np.int64)
+    # At most 256 squares a side, however far apart the points are.
+    side = max(cutoff, (hi_x - lo_x) / 256.0, (hi_y - lo_y) / 256.0, 1e-9)
+    nx = int((hi_x - lo_x) / side) + 1
+    ny = int((hi_y - lo_y) / side) + 1
+    square = np.full(n, -1, dtype=np.int64)
+    starts = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        if finite[i]:
+            sx = min(int((positions[i, 0] - lo_x) / side), nx - 1)
+            sy = min(int((positions[i, 1] - lo_y) / side), ny - 1)
+            square[i] = sy * nx + sx
+            starts[square[i] + 1] += 1
+    for c in range(nx * ny):
+        starts[c + 1] += starts[c]
+    members = np.empty(starts[-1], dtype=np.int64)
+    filled = starts[:-1].copy()
+    for i in range(n):  # ascending, so each square lists its points in index order
+        if square[i] >= 0:
+            members[filled[square[i]]] = i
+            filled[square[i]] += 1
+    cut2 = cutoff * cutoff
+    pairs = np.empty((max(4 * n, 16), 2), dtype=np.int64)
+    count = 0
+    near = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        if square[i] < 0:
+            continue
+        sx, sy = square[i] % nx, square[i] // nx
+        found = 0
+        for qy in range(max(sy - 1, 0), min(sy + 2, ny)):
+            for qx in range(max(sx - 1, 0), min(sx + 2, nx)):
+                c = qy * nx + qx
+                for k in range(starts[c], starts[c + 1]):
+                    j = members[k]
+                    if j <= i:
+                        continue
+                    dx, dy = positions[i, 0] - positions[j, 0], positions[i, 1] - positions[j, 1]
+                    if dx * dx + dy * dy <= cut2:
+                        near[found] = j
+                        found += 1
+        if count + found > pairs.shape[0]:
+            grown = np.empty((2 * (count + found), 2), dtype=np.int64)
+            grown[:count] = pairs[:count]
+            pairs = grown
+        near[:found].sort()
+        for k in range(found):
+            pairs[count, 0], pairs[count, 1] = i, near[k]
+            count += 1
+    return pairs[:count].copy()
 
 
 @njit(cache=True)

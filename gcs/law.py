@@ -60,7 +60,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from . import kernels
 from .scenario import (
@@ -205,16 +204,16 @@ def traction_velocity(
 def neighbour_pairs(
     positions: np.ndarray, cutoff: float, candidates: np.ndarray | None = None
 ) -> np.ndarray:
-    """(P, 2) index pairs i < j closer than ``cutoff``, among ``candidates`` pairs if given.
+    """(P, 2) index pairs i < j within ``cutoff``, or closer than it among ``candidates``.
 
-    One k-d tree query for a wide cutoff can serve every narrower one through ``candidates``.
+    Without candidates the pairs come sorted from a cell-list search
+    (``gcs.kernels.close_pairs``), so one query for a wide cutoff can serve every narrower one
+    through ``candidates``.
     """
     if candidates is not None:
         gap = positions[candidates[:, 0]] - positions[candidates[:, 1]]
         return candidates[np.hypot(gap[:, 0], gap[:, 1]) < cutoff]
-    if len(positions) < 2:
-        return np.zeros((0, 2), dtype=np.intp)
-    return cKDTree(positions).query_pairs(cutoff, output_type="ndarray")
+    return kernels.close_pairs(np.ascontiguousarray(positions, dtype=float), float(cutoff))
 
 
 def pairwise_repulsion(
@@ -476,7 +475,7 @@ def interaction_step(
     saturates the sum against the measured ``velocities``; ``braking_filter`` has the last
     word. UAVs not ``steered`` count as still for alignment and are commanded zero; obstacle
     repulsion and shill alignment act only on the ``wall_terms`` UAVs, the braking filter
-    keeps every steered UAV clear of walls. One k-d tree query serves every pairwise term; the
+    keeps every steered UAV clear of walls. One neighbour query serves every pairwise term; the
     rest runs in the loop forms of :mod:`gcs.kernels`, which follow these functions operation
     by operation.
     """
