@@ -4,7 +4,7 @@ Each kernel is a pure function of arrays, the loop form of an operation whose ve
 form would allocate (rays × samples) or (scans × cells) temporaries on every call. The callers
 in :mod:`gcs.belief` document what they compute; these only say how.
 
-The sight and sensing kernels (``sense_and_pull``, ``exact_gains``, ``station_views``,
+The sight and sensing kernels (``sense_and_pull``, ``exact_views``, ``station_views``,
 ``stencil_views``) split their work over numba's threads: each task writes its own slots and
 the results are gathered in the serial order, so they return what one thread would, to the
 last bit. The engine calls them from one thread only (numba's default thread pool is not for
@@ -186,7 +186,7 @@ def farthest_in_sight(
 
 
 @njit(cache=True, parallel=True)
-def exact_gains(
+def exact_views(
     clearance: np.ndarray,
     origin_x: float,
     origin_y: float,
@@ -197,23 +197,22 @@ def exact_gains(
     positions: np.ndarray,
     offsets: np.ndarray,
     radius: float,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Demand cells each position would see: within ``radius`` of it and a clear segment.
 
     ``cells`` (B, 2) are the positions' cells, ``offsets`` (S, 2) the stencil, ``demand``
-    the padded (H, W) grid; cells off the grid are skipped.
+    the padded (H, W) grid; cells off the grid are skipped. Returns the flat indices seen, in
+    stencil order and concatenated, and the start of each position's run (B + 1,).
     """
     h, w = demand.shape
     n, n_off = positions.shape[0], offsets.shape[0]
-    gains = np.zeros(n, dtype=np.int64)
     r2 = radius * radius
+    seen = np.zeros((n, n_off), dtype=np.bool_)
     # One task per (position, slice of the stencil): a pick scores only a few positions.
     slices = 8
-    counts = np.zeros(n * slices, dtype=np.int64)
     for task in prange(n * slices):
         m, part = task // slices, task % slices
         px, py = positions[m, 0], positions[m, 1]
-        count = 0
         for s in range(part, n_off, slices):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
@@ -223,12 +222,17 @@ def exact_gains(
             ey = origin_y + (iy + 0.5) * resolution
             if (ex - px) ** 2 + (ey - py) ** 2 > r2:
                 continue
-            if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
+            seen[m, s] = _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey)
+    flat = np.empty(n * n_off, dtype=np.int64)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    count = 0
+    for m in range(n):
+        for s in range(n_off):
+            if seen[m, s]:
+                flat[count] = (cells[m, 0] + offsets[s, 0]) * w + cells[m, 1] + offsets[s, 1]
                 count += 1
-        counts[task] = count
-    for task in range(n * slices):
-        gains[task // slices] += counts[task]
-    return gains
+        starts[m + 1] = count
+    return flat[:count], starts
 
 
 @njit(cache=True, parallel=True)
@@ -1194,11 +1198,107 @@ def nearest_obstacle_points(
     return points, valid
 
 
+# ----- the planner's candidate ranking (gcs.landing._CandidatePool) -----------------------------
+#
+# Min-heaps of (value, key) pairs in two arrays, ordered as heapq orders tuples: by value, then
+# key. Pops follow that total order whatever the heap's layout, so they match heapq's exactly.
+
+
 @njit(cache=True)
-def count_nonzero_at(values: np.ndarray, at: np.ndarray) -> int:
-    """``np.count_nonzero(values[at])`` without the gathered copy."""
-    count = 0
-    for k in at:
-        if values[k]:
-            count += 1
-    return count
+def _heap_push(values: np.ndarray, keys: np.ndarray, size: int, value: float, key: int) -> int:
+    k = size
+    while k > 0:
+        parent = (k - 1) >> 1
+        if values[parent] < value or (values[parent] == value and keys[parent] <= key):
+            break
+        values[k], keys[k] = values[parent], keys[parent]
+        k = parent
+    values[k], keys[k] = value, key
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(values: np.ndarray, keys: np.ndarray, size: int) -> tuple[float, int, int]:
+    value, key = values[0], keys[0]
+    size -= 1
+    last_value, last_key = values[size], keys[size]
+    k = 0
+    while True:
+        child = 2 * k + 1
+        if child >= size:
+            break
+        right = child + 1
+        if right < size and (
+            values[right] < values[child]
+            or (values[right] == values[child] and keys[right] < keys[child])
+        ):
+            child = right
+        if values[child] > last_value or (values[child] == last_value and keys[child] >= last_key):
+            break
+        values[k], keys[k] = values[child], keys[child]
+        k = child
+    values[k], keys[k] = last_value, last_key
+    return value, key, size
+
+
+@njit(cache=True)
+def heap_push_many(
+    values: np.ndarray, keys: np.ndarray, size: int, new_values: np.ndarray, new_keys: np.ndarray
+) -> int:
+    """Push the pairs (new_values[k], new_keys[k]); the arrays must have room. Returns the size."""
+    for k in range(new_values.shape[0]):
+        size = _heap_push(values, keys, size, new_values[k], new_keys[k])
+    return size
+
+
+@njit(cache=True)
+def stencil_shortlist(
+    values: np.ndarray,
+    keys: np.ndarray,
+    size: int,
+    alive: np.ndarray,
+    runs: np.ndarray,
+    run_start: np.ndarray,
+    run_length: np.ndarray,
+    demand: np.ndarray,
+    shortlist: int,
+) -> tuple[int, np.ndarray, np.ndarray]:
+    """Pop the ``shortlist`` candidates of highest current gain off a heap of (−gain, key).
+
+    Heap gains are stale bounds. A popped ``alive`` candidate's gain is recounted (its cells
+    ``runs[run_start[key]:][:run_length[key]]`` in ``demand``); it is pushed back if the heap's
+    top bound now beats it, else taken. Returns the heap's new size, the gains and the keys.
+    """
+    top_gain = np.empty(shortlist)
+    top_key = np.empty(shortlist, dtype=np.int64)
+    taken = 0
+    while size > 0 and taken < shortlist:
+        _, key, size = _heap_pop(values, keys, size)
+        if not alive[key]:
+            continue
+        count = 0
+        for k in range(run_start[key], run_start[key] + run_length[key]):
+            if demand[runs[k]]:
+                count += 1
+        gain = float(count)
+        if size > 0 and values[0] < -gain:
+            size = _heap_push(values, keys, size, -gain, key)  # fell behind: try again
+            continue
+        top_gain[taken], top_key[taken] = gain, key
+        taken += 1
+    return size, top_gain[:taken], top_key[:taken]
+
+
+@njit(cache=True)
+def count_nonzero_runs(
+    values: np.ndarray, runs: np.ndarray, run_start: np.ndarray, run_length: np.ndarray,
+    keys: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """``np.count_nonzero(values[run])`` (K,) for the run of each of ``keys``."""
+    out = np.zeros(keys.shape[0], dtype=np.int64)
+    for m in range(keys.shape[0]):
+        key = keys[m]
+        for k in range(run_start[key], run_start[key] + run_length[key]):
+            if values[runs[k]]:
+                out[m] += 1
+    return out

@@ -25,7 +25,6 @@ flies to each site.
 
 from __future__ import annotations
 
-import heapq
 import itertools
 from collections.abc import Generator
 from dataclasses import dataclass, field
@@ -106,20 +105,19 @@ class StationPlanner:
 
     def views(
         self, positions: np.ndarray, demand: np.ndarray
-    ) -> tuple[list[np.ndarray], np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Approximate views: one digital ray per cell through the coarse map.
 
-        Returns the flat padded cells each position sees, and how many of them are in
-        ``demand``. Fast enough for every candidate at once; used to rank candidates, never to
-        decide cover or support.
+        Returns the flat padded cells each position sees (concatenated runs), the start of
+        each position's run (B + 1,), and how many of them are in ``demand`` (B,). Fast enough
+        for every candidate at once; used to rank candidates, never to decide cover or support.
         """
         b = self.belief
         positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
-        seen, starts, gains = kernels.stencil_views(
+        return kernels.stencil_views(
             b.opaque, b.known_free, demand, b.cells_of(positions), positions,
             self._offsets, self._parents, b.origin[0], b.origin[1], b.resolution, self.radius,
         )  # fmt: skip
-        return np.split(seen, starts[1:-1]), gains
 
     def station_views(self, positions: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact views of stations: (cells seen, cells supported) as flat padded indices."""
@@ -134,12 +132,15 @@ class StationPlanner:
             zip(np.split(seen, seen_starts[1:-1]), np.split(core, core_starts[1:-1]), strict=True)
         )
 
-    def exact_gains(self, positions: np.ndarray, demand: np.ndarray) -> np.ndarray:
-        """Demand cells (B,) that stations at ``positions`` (B, 2) would each see exactly:
-        one sight line per (station, demand cell within r) pair."""
+    def exact_views(
+        self, positions: np.ndarray, demand: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Demand cells that stations at ``positions`` (B, 2) would each see exactly, one
+        sight line per (station, demand cell within r) pair: flat padded cells (concatenated
+        runs) and the start of each position's run (B + 1,)."""
         b = self.belief
         positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
-        return kernels.exact_gains(
+        return kernels.exact_views(
             b.sight_clearance(), b.origin[0], b.origin[1], b.resolution / b.fine,
             b.resolution, demand, b.cells_of(positions), positions, self._offsets, self.radius,
         )  # fmt: skip
@@ -300,22 +301,78 @@ class StationPlanner:
         return position, gain, needed
 
 
+class _Runs:
+    """A run of flat cell indices per key, in one growing buffer (for the compiled kernels).
+
+    Runs are stencils of thousands of cells for thousands of candidates: int32 halves them.
+    """
+
+    def __init__(self, keys: int) -> None:
+        self.cells = np.empty(1 << 20, dtype=np.int32)
+        self.used = 0
+        self.start = np.zeros(keys, dtype=np.int64)
+        self.length = np.zeros(keys, dtype=np.int64)
+
+    def store(self, keys: np.ndarray, cells: np.ndarray, starts: np.ndarray) -> None:
+        """Run k of ``cells`` (``cells[starts[k]:starts[k + 1]]``) becomes that of keys[k]."""
+        end = self.used + len(cells)
+        if end > len(self.cells):
+            grown = np.empty(max(end, 2 * len(self.cells)), dtype=np.int32)
+            grown[: self.used] = self.cells[: self.used]
+            self.cells = grown
+        self.cells[self.used : end] = cells
+        self.start[keys] = self.used + starts[:-1]
+        self.length[keys] = np.diff(starts)
+        self.used = end
+
+    def count_nonzero(self, values: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """Cells of each key's run (K,) where the flat ``values`` are nonzero."""
+        return kernels.count_nonzero_runs(values, self.cells, self.start, self.length, keys)
+
+
+class _GainHeap:
+    """A max-heap of (gain, key) as a min-heap of (−gain, key) on arrays; it pops in the
+    order heapq pops such tuples (:func:`gcs.kernels.stencil_shortlist`)."""
+
+    def __init__(self) -> None:
+        self.values = np.empty(1024)
+        self.keys = np.empty(1024, dtype=np.int64)
+        self.size = 0
+
+    def push(self, gains: np.ndarray, keys: np.ndarray) -> None:
+        end = self.size + len(keys)
+        if end > len(self.values):
+            capacity = max(end, 2 * len(self.values))
+            self.values = np.resize(self.values, capacity)
+            self.keys = np.resize(self.keys, capacity)
+        self.size = kernels.heap_push_many(
+            self.values, self.keys, self.size,
+            -np.asarray(gains, dtype=float), np.asarray(keys, dtype=np.int64),
+        )  # fmt: skip
+
+
 class _CandidatePool:
     """Candidates with stencil views, ranked lazily by stencil gain (a max-heap of stale gains).
 
     Stale gains only overestimate (demand only shrinks), so popping until a refreshed gain
     still tops the heap yields the current stencil ranking without rescoring everyone. Heap k
     holds the candidates with at least k supporters (k = 0..3; support only grows), so a pick
-    asking for k supporters never pops past a candidate without them.
+    asking for k supporters never pops past a candidate without them. A candidate's exact view
+    of demand is traced once: later exact gains count what is still in demand on it.
     """
 
     def __init__(self, planner: StationPlanner) -> None:
         self.planner = planner
         self.width = planner.belief.shape[1]
-        self.flat: dict[int, np.ndarray] = {}  # candidate cell (flat index) → seen cells
-        self.heaps: list[list[tuple[float, int]]] = [[] for _ in range(REQUIRED_VIEWS + 1)]
+        size = planner.belief.shape[0] * self.width
+        self.members: dict[int, None] = {}  # candidate cells (flat index), in order of arrival
+        self.alive = np.zeros(size, dtype=bool)  # the same, for the kernels
+        self.views = _Runs(size)  # stencil views of candidates
+        self.exact = _Runs(size)  # exact views of the demand when first scored
+        self.traced = np.zeros(size, dtype=bool)  # has an exact view
+        self.heaps = [_GainHeap() for _ in range(REQUIRED_VIEWS + 1)]
         # The last heap each cell's candidate is in; REQUIRED_VIEWS where there is none to move.
-        self.level = np.full(planner.belief.shape[0] * self.width, REQUIRED_VIEWS, dtype=np.int8)
+        self.level = np.full(size, REQUIRED_VIEWS, dtype=np.int8)
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
         self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
         self._demand_version = 0  # bumped by demand_shrank
@@ -327,7 +384,7 @@ class _CandidatePool:
         """Rank the new ``cells`` by their stencil gain, yielding after each batch."""
         keys = cells[:, 0] * self.width + cells[:, 1]
         fresh = np.array(
-            [k not in self.flat and k not in self.useless for k in keys.tolist()], dtype=bool
+            [k not in self.members and k not in self.useless for k in keys.tolist()], dtype=bool
         )
         if not fresh.any():
             return
@@ -335,30 +392,29 @@ class _CandidatePool:
         for lo in range(0, len(cells), VIEW_BATCH):
             if lo:
                 yield
-            batch = slice(lo, lo + VIEW_BATCH)
-            centres = self.planner.belief.cell_centres(cells[batch])
-            seen, gains = self.planner.views(centres, demand)
-            levels = np.minimum(support[keys[batch]], REQUIRED_VIEWS).tolist()
-            for key, cells_seen, gain, level in zip(
-                keys[batch].tolist(), seen, gains, levels, strict=True
-            ):
-                self.flat[key] = cells_seen
-                self.level[key] = level
-                for heap in self.heaps[: level + 1]:
-                    heapq.heappush(heap, (-float(gain), key))
+            batch = keys[lo : lo + VIEW_BATCH]
+            centres = self.planner.belief.cell_centres(cells[lo : lo + VIEW_BATCH])
+            seen, starts, gains = self.planner.views(centres, demand)
+            self.views.store(batch, seen, starts)
+            levels = np.minimum(support[batch], REQUIRED_VIEWS)
+            self.level[batch] = levels
+            self.members.update(dict.fromkeys(batch.tolist()))
+            self.alive[batch] = True
+            for k, heap in enumerate(self.heaps):
+                heap.push(gains[levels >= k], batch[levels >= k])
 
     def supported(self, cells: np.ndarray, support: np.ndarray) -> None:
         """``support`` rose on flat ``cells``: the candidates there join the heaps they now
         qualify for, their cells seen bounding their gain until it is refreshed."""
         now = np.minimum(support[cells], REQUIRED_VIEWS).astype(np.int8)
         rose = now > self.level[cells]
-        for key, old, new in zip(
-            cells[rose].tolist(), self.level[cells[rose]].tolist(), now[rose].tolist(), strict=True
-        ):
-            self.level[key] = new
-            if key in self.flat:
-                for heap in self.heaps[old + 1 : new + 1]:
-                    heapq.heappush(heap, (-float(len(self.flat[key])), key))
+        keys, new = cells[rose], now[rose]
+        old = self.level[keys]
+        self.level[keys] = new
+        live = self.alive[keys]
+        for k in range(1, REQUIRED_VIEWS + 1):
+            joins = live & (old < k) & (new >= k)
+            self.heaps[k].push(self.views.length[keys[joins]], keys[joins])
 
     def demand_shrank(self) -> None:
         """A site was added: every exact gain so far is only a bound now."""
@@ -367,40 +423,36 @@ class _CandidatePool:
     def centre(self, key: int) -> np.ndarray:
         return self.planner.belief.cell_centres(np.array([key // self.width, key % self.width]))
 
+    def _drop(self, key: int) -> None:
+        self.members.pop(key, None)
+        self.alive[key] = False
+
     def drop_near(self, position: np.ndarray, spacing: float) -> None:
-        if not self.flat:
+        if not self.members:
             return
-        keys = np.fromiter(self.flat, dtype=np.intp)
+        keys = np.fromiter(self.members, dtype=np.intp)
         cells = np.stack([keys // self.width, keys % self.width], axis=1)
         gap = np.hypot(*(self.planner.belief.cell_centres(cells) - position).T)
         for key in keys[gap < spacing].tolist():
-            del self.flat[key]
+            self._drop(key)
 
     def best(
         self, demand: np.ndarray, shortlist: int, support: np.ndarray, needed: int
     ) -> tuple[np.ndarray, int] | None:
         """Best exact gain among the stencil's top ``shortlist`` candidates that have
         ``needed`` supporters; None when none of them gains."""
-        flat_demand = demand.ravel()
         heap = self.heaps[needed]
-        top: list[tuple[float, int]] = []
-        while heap and len(top) < shortlist:
-            key = heapq.heappop(heap)[1]
-            if key not in self.flat:
-                continue
-            gain = float(kernels.count_nonzero_at(flat_demand, self.flat[key]))
-            if heap and heap[0][0] < -gain:
-                heapq.heappush(heap, (-gain, key))  # fell behind: requeue, try again
-                continue
-            top.append((gain, key))
-        best = self._best_exact([key for _, key in top], demand)
+        heap.size, gains, keys = kernels.stencil_shortlist(
+            heap.values, heap.keys, heap.size, self.alive,
+            self.views.cells, self.views.start, self.views.length, demand.ravel(), shortlist,
+        )  # fmt: skip
+        best = self._best_exact(keys.tolist(), demand)
         if best is None:
             # The stencil's favourites gain nothing exactly (it misjudges cells along walls):
             # rank every qualifying candidate by exact gain instead.
-            best = self._best_exact([k for k in self.flat if support[k] >= needed], demand)
-        for gain, key in top:  # back into the ranking
-            if key in self.flat:
-                heapq.heappush(heap, (-gain, key))
+            best = self._best_exact([k for k in self.members if support[k] >= needed], demand)
+        back = self.alive[keys]  # back into the ranking
+        heap.push(gains[back], keys[back])
         return best
 
     def _best_exact(self, keys: list[int], demand: np.ndarray) -> tuple[np.ndarray, int] | None:
@@ -412,7 +464,7 @@ class _CandidatePool:
         """
         unscored = [k for k in keys if k not in self.exact_bound]
         self._score(unscored, demand)
-        ranked = sorted((k for k in keys if k in self.flat), key=self.exact_bound.__getitem__)
+        ranked = sorted((k for k in keys if k in self.members), key=self.exact_bound.__getitem__)
         ranked.reverse()
         # Scored since demand last shrank: exact already (the picks of one step share them).
         fresh = {k for k in ranked if self._scored_at.get(k) == self._demand_version}
@@ -420,7 +472,7 @@ class _CandidatePool:
         for lo in range(0, len(ranked), EXACT_BATCH):
             if self.exact_bound.get(ranked[lo], 0) <= best_gain:
                 break
-            batch = [k for k in ranked[lo : lo + EXACT_BATCH] if k in self.flat]
+            batch = [k for k in ranked[lo : lo + EXACT_BATCH] if k in self.members]
             self._score([k for k in batch if k not in fresh], demand)
             for key in batch:
                 gain = self.exact_bound.get(key, 0)
@@ -431,15 +483,21 @@ class _CandidatePool:
     def _score(self, keys: list[int], demand: np.ndarray) -> None:
         if not keys:
             return
-        cells = np.array(keys, dtype=np.intp)
-        centres = self.planner.belief.cell_centres(
-            np.stack([cells // self.width, cells % self.width], axis=1)
-        )
-        for key, gain in zip(keys, self.planner.exact_gains(centres, demand).tolist(), strict=True):
+        cells = np.array(keys, dtype=np.int64)
+        new = cells[~self.traced[cells]]
+        if len(new):
+            # Demand only shrinks: the demand seen now holds all a later gain can count.
+            centres = self.planner.belief.cell_centres(
+                np.stack([new // self.width, new % self.width], axis=1)
+            )
+            self.exact.store(new, *self.planner.exact_views(centres, demand))
+            self.traced[new] = True
+        gains = self.exact.count_nonzero(demand.ravel(), cells)
+        for key, gain in zip(keys, gains.tolist(), strict=True):
             self._scored_at[key] = self._demand_version
             if gain > 0:
                 self.exact_bound[key] = gain
             else:
                 self.exact_bound.pop(key, None)
-                self.flat.pop(key, None)
+                self._drop(key)
                 self.useless.add(key)

@@ -240,8 +240,8 @@ def test_wall_distance_kept_up_to_date_matches_ground_truth():
     assert np.all(ours[checked] >= truth / np.sqrt(2) - 0.1 - 1e-9)
 
 
-def test_planner_views_and_exact_gains_are_their_array_forms(explored_small):
-    """The planner's compiled stencil views and exact gains, against the array equations:
+def test_planner_views_and_exact_views_are_their_array_forms(explored_small):
+    """The planner's compiled stencil views and exact views, against the array equations:
     one digital ray per stencil cell (DiscStencil.visible), and one sight line per demand cell."""
     from gcs.landing import StationPlanner
 
@@ -251,7 +251,8 @@ def test_planner_views_and_exact_gains_are_their_array_forms(explored_small):
     positions = rng.uniform(0.5, 19.5, (60, 2))
     positions = positions[world.clearance(positions) > 0.3]
     demand = (belief.known_free & (rng.random(belief.shape) < 0.6)).astype(np.int8)
-    seen, gains = planner.views(positions, demand)
+    seen, starts, gains = planner.views(positions, demand)
+    seen = np.split(seen, starts[1:-1])
 
     stencil = planner.stencil
     cells = belief.cells_of(positions)
@@ -269,8 +270,11 @@ def test_planner_views_and_exact_gains_are_their_array_forms(explored_small):
     wanted = (demand.ravel()[flat] > 0) & (distance <= 6.0)
     owner, idx = np.nonzero(wanted)
     clear = belief.line_of_sight(positions[owner], centres[owner, idx])
+    exact, starts = planner.exact_views(positions, demand)
+    exact = np.split(exact, starts[1:-1])
+    for k in range(len(positions)):
+        assert np.array_equal(exact[k], flat[k][wanted[k]][clear[owner == k]])
     expect_gains = np.bincount(owner[clear], minlength=len(positions))
-    assert np.array_equal(planner.exact_gains(positions, demand), expect_gains)
     assert expect_gains.min() < expect_gains.max()  # the pillar hides cells from some
 
 
@@ -431,3 +435,76 @@ def test_nearest_true_cell_is_as_near_as_scipys(h, w, density, seed):
     distance = ndimage.distance_transform_edt(~mask)
     ours = np.hypot(*(nearest - cells).T)
     assert ours == pytest.approx(distance[cells[:, 0], cells[:, 1]])
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    ops=st.lists(
+        st.one_of(
+            st.tuples(st.integers(-6, 0), st.integers(0, 9)),  # push (value, key): many ties
+            st.just(None),  # pop
+        ),
+        max_size=200,
+    )
+)
+def test_gain_heap_pops_in_heapqs_tuple_order(ops):
+    """The planner's array heap pops exactly the pairs heapq pops, duplicates and ties too."""
+    import heapq
+
+    from gcs.landing import _GainHeap
+
+    ours, theirs = _GainHeap(), []
+    for op in ops:
+        if op is None:
+            if theirs:
+                expected = heapq.heappop(theirs)
+                value, key, ours.size = kernels._heap_pop(ours.values, ours.keys, ours.size)
+                assert (value, key) == expected
+        else:
+            heapq.heappush(theirs, (float(op[0]), op[1]))
+            ours.push(np.array([-op[0]]), np.array([op[1]]))
+    assert ours.size == len(theirs)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), shortlist=st.integers(1, 6))
+def test_stencil_shortlist_is_the_lazy_heapq_ranking(seed, shortlist):
+    """Popping stale bounds until a recounted gain still tops the heap, as a heapq loop does."""
+    import heapq
+
+    from gcs.landing import _GainHeap, _Runs
+
+    rng = np.random.default_rng(seed)
+    n_keys, n_cells = 40, 60
+    demand = (rng.random(n_cells) < 0.5).astype(np.int8)
+    runs = [rng.choice(n_cells, size=rng.integers(0, 30), replace=False) for _ in range(n_keys)]
+    alive = rng.random(n_keys) < 0.8
+    store = _Runs(n_keys)
+    starts = np.cumsum([0] + [len(r) for r in runs])
+    store.store(np.arange(n_keys), np.concatenate(runs).astype(np.int64), starts)
+    # Bounds at or above the true gains, with a key or two queued twice.
+    keys = np.r_[np.arange(n_keys), rng.integers(0, n_keys, 5)]
+    bounds = np.array([len(runs[k]) for k in keys], dtype=float)
+    heap = _GainHeap()
+    heap.push(bounds, keys)
+    reference = [(-b, int(k)) for b, k in zip(bounds, keys, strict=True)]
+    heapq.heapify(reference)
+    expected = []
+    while reference and len(expected) < shortlist:
+        key = heapq.heappop(reference)[1]
+        if not alive[key]:
+            continue
+        gain = float(np.count_nonzero(demand[runs[key]]))
+        if reference and reference[0][0] < -gain:
+            heapq.heappush(reference, (-gain, key))
+            continue
+        expected.append((gain, key))
+    heap.size, gains, got = kernels.stencil_shortlist(
+        heap.values, heap.keys, heap.size, alive,
+        store.cells, store.start, store.length, demand, shortlist,
+    )  # fmt: skip
+    assert list(zip(gains.tolist(), got.tolist(), strict=True)) == expected
+    assert heap.size == len(reference)
+    left = heap.size
+    remaining = sorted(zip((-heap.values[:left]).tolist(), heap.keys[:left].tolist(), strict=True))
+    assert remaining == sorted((-v, k) for v, k in reference)
