@@ -4,11 +4,11 @@ Each kernel is a pure function of arrays, the loop form of an operation whose ve
 form would allocate (rays × samples) or (scans × cells) temporaries on every call. The callers
 in :mod:`gcs.belief` document what they compute; these only say how.
 
-The sight and sensing kernels (``sense_and_pull``, ``exact_views``, ``station_views``,
-``stencil_views``) split their work over numba's threads: each task writes its own slots and
-the results are gathered in the serial order, so they return what one thread would, to the
-last bit. The engine calls them from one thread only (numba's default thread pool is not for
-concurrent callers).
+The scan, sight and sensing kernels (``mark_scans``, ``sense_and_pull``, ``exact_views``,
+``station_views``, ``stencil_views``) split their work over numba's threads: each task reads
+the inputs as they came and writes only its own slots, and the results are applied in the
+serial order, so they return what one thread would, to the last bit. The engine calls them
+from one thread only (numba's default thread pool is not for concurrent callers).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def mark_scans(
     free: np.ndarray,
     inside: np.ndarray,
@@ -57,11 +57,15 @@ def mark_scans(
     changes = 0
     fine_res = resolution / fine
     samples = math.ceil(join_m / (0.2 * fine_res)) + 1
-    for m in range(positions.shape[0]):
+    n_scans, n_off = positions.shape[0], offsets.shape[0]
+    # Free cells, judged for every scan at once over numba's threads on the map as it was
+    # (reads only), then marked in scan order: the serial loop's map and count.
+    freed = np.zeros((n_scans, n_off), dtype=np.bool_)
+    for m in prange(n_scans):
         px, py = positions[m, 0], positions[m, 1]
         cx = math.floor((px - origin_x) / resolution)
         cy = math.floor((py - origin_y) / resolution)
-        for s in range(offsets.shape[0]):
+        for s in range(n_off):
             iy = cy + offsets[s, 0]
             ix = cx + offsets[s, 1]
             if iy < 0 or ix < 0 or iy >= h or ix >= w or free[iy, ix] or not inside[iy, ix]:
@@ -73,9 +77,22 @@ def mark_scans(
             r0, r1, r2 = ranges[m, k], ranges[m, (k + 1) % sectors], ranges[m, (k - 1) % sectors]
             if math.isnan(r0) or math.isnan(r1) or math.isnan(r2):
                 continue  # an unknown sector vouches for nothing
-            if dist < min(r0, r1, r2) - 0.05:
-                free[iy, ix] = True
+            freed[m, s] = dist < min(r0, r1, r2) - 0.05
+    for m in range(n_scans):
+        cx = math.floor((positions[m, 0] - origin_x) / resolution)
+        cy = math.floor((positions[m, 1] - origin_y) / resolution)
+        for s in range(n_off):
+            if freed[m, s] and not free[cy + offsets[s, 0], cx + offsets[s, 1]]:
+                free[cy + offsets[s, 0], cx + offsets[s, 1]] = True
                 changes += 1
+    # Each sector's hit and the surface samples joining it to the next: found in parallel
+    # among cells not yet marked, then marked in scan, sector and sample order.
+    hits = np.full((n_scans, sectors), -1, dtype=np.int64)
+    marks = np.empty((n_scans, sectors * samples), dtype=np.int64)
+    n_marks = np.zeros(n_scans, dtype=np.int64)
+    for m in prange(n_scans):
+        px, py = positions[m, 0], positions[m, 1]
+        count = 0
         for k in range(sectors):
             r = ranges[m, k]
             if not r < max_range - 1e-6:  # nothing seen, or unknown (NaN)
@@ -86,8 +103,7 @@ def mark_scans(
             iy = math.floor((hy - origin_y) / resolution)
             ix = math.floor((hx - origin_x) / resolution)
             if 0 <= iy < h and 0 <= ix < w and not occupied[iy, ix]:
-                occupied[iy, ix] = True
-                changes += 1
+                hits[m, k] = iy * w + ix
             ax, ay = px + r * math.sin(b), py + r * math.cos(b)
             k2 = (k + 1) % sectors
             r2 = ranges[m, k2]
@@ -101,10 +117,25 @@ def mark_scans(
                 fy = math.floor((sy - origin_y) / fine_res)
                 fx = math.floor((sx - origin_x) / fine_res)
                 if 0 <= fy < fh and 0 <= fx < fw and not surface[fy, fx]:
-                    surface[fy, fx] = True
-                    _bring_walls_closer(
-                        wall_cells, fy // wall_step, fx // wall_step, wall_cell, wall_cap
-                    )
+                    marks[m, count] = fy * fw + fx
+                    count += 1
+        n_marks[m] = count
+    flat_occupied = occupied.reshape(-1)
+    flat_surface = surface.reshape(-1)
+    for m in range(n_scans):
+        for k in range(sectors):
+            cell = hits[m, k]
+            if cell >= 0 and not flat_occupied[cell]:
+                flat_occupied[cell] = True
+                changes += 1
+        for j in range(n_marks[m]):
+            cell = marks[m, j]
+            if not flat_surface[cell]:
+                flat_surface[cell] = True
+                _bring_walls_closer(
+                    wall_cells, (cell // fw) // wall_step, (cell % fw) // wall_step, wall_cell,
+                    wall_cap,
+                )  # fmt: skip
     return changes
 
 

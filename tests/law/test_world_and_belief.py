@@ -224,6 +224,9 @@ def test_wall_distance_kept_up_to_date_matches_ground_truth():
         stepwise.wall_distance()
     at_once = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72, cap)
     at_once.integrate_scans(spots, world.scan(spots))
+    # Scans judged in parallel mark what one scan after another does.
+    for layer in ("free", "occupied", "surface"):
+        assert np.array_equal(getattr(stepwise, layer), getattr(at_once, layer)), layer
     assert np.array_equal(stepwise.wall_distance(), at_once.wall_distance())
     from_scratch = kernels.wall_distance_at_centres(
         at_once.surface, ~at_once.inside, 2, 5, at_once._wall_cap
