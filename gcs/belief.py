@@ -282,6 +282,11 @@ class PathGraph:
         )
         # Both directions stored, so dijkstra runs directed and does not symmetrise it per call.
         self.graph = csr_matrix((lengths, indices, indptr), shape=(flat.size, flat.size))
+        self._csr = (
+            self.graph.indptr.astype(np.int64),
+            self.graph.indices.astype(np.int64),
+            self.graph.data.astype(float),
+        )
 
     def nodes_at(self, cells: np.ndarray) -> np.ndarray:
         """Graph node of each cell (N, 2), or of its nearest passable cell: UAVs hugging a wall
@@ -300,10 +305,18 @@ class PathGraph:
         src = self.node_of[np.flatnonzero(sources.ravel() & self.passable.ravel())]
         out = np.full(int(np.prod(self.shape)), np.inf)
         if src.size:
-            out[self.cells] = dijkstra(
-                self.graph, directed=True, indices=src, min_only=True, limit=limit
-            )
+            out[self.cells] = kernels.distance_field(*self._csr, src.astype(np.int64), limit)
         return out.reshape(self.shape)
+
+    def distances_from(self, cells: np.ndarray) -> np.ndarray:
+        """One geodesic distance field (K, H, W) from each cell (K, 2), computed in parallel;
+        inf throughout for a cell that is not passable."""
+        cells = np.asarray(cells, dtype=np.intp).reshape(-1, 2)
+        nodes = self.node_of[cells[:, 0] * self.shape[1] + cells[:, 1]].astype(np.int64)
+        out = np.full((len(cells), int(np.prod(self.shape))), np.inf)
+        if len(cells):
+            out[:, self.cells] = kernels.distance_fields(*self._csr, nodes, np.inf)
+        return out.reshape(len(cells), *self.shape)
 
     def allocate(
         self, origins: np.ndarray, targets: np.ndarray

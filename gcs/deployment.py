@@ -632,7 +632,7 @@ class DeploymentEngine:
             if d < best - 0.5:
                 self._progress[uav] = (d, t)
             elif t - since > STUCK_AFTER_S:
-                self.fields.set(uav, self._field_to(self.goal[uav]))
+                self.fields.set(uav, self._fields_to(self.goal[uav])[0])
                 self._progress[uav] = (d, t)
                 self.log(t, "path_replanned", uav)
 
@@ -690,11 +690,9 @@ class DeploymentEngine:
             claimed[iy, ix] = True
         return claimed
 
-    def _field_to(self, position: np.ndarray) -> np.ndarray:
-        source = np.zeros(self.belief.shape, dtype=bool)
-        cell = self.belief.cells_of(position)[0]
-        source[cell[0], cell[1]] = True
-        return self._graph.distance(source)
+    def _fields_to(self, positions: np.ndarray) -> np.ndarray:
+        """Path distance fields (K, H, W), one to each of ``positions`` (K, 2)."""
+        return self._graph.distances_from(self.belief.cells_of(positions))
 
     def _plan(self, t: float, positions: np.ndarray, reachable: np.ndarray) -> None:
         """Once the floor is explored: greedy sites for the cover still missing, given to UAVs.
@@ -726,11 +724,11 @@ class DeploymentEngine:
             self.planner.refresh_views()
             yield
         sites = yield from self.planner.plan(allowed, cramped, max_sites, t)
-        fields = []
-        for k, site in enumerate(sites):
-            if k and k % PATHS_PER_STEP == 0:
+        fields: list[np.ndarray] = []
+        for lo in range(0, len(sites), PATHS_PER_STEP):
+            if lo:
                 yield
-            fields.append(self._field_to(site.position))
+            fields.extend(self._fields_to([s.position for s in sites[lo : lo + PATHS_PER_STEP]]))
         return _Plan(sites, fields)
 
     def _advance_plan(self, t: float, positions: np.ndarray) -> None:
@@ -828,13 +826,18 @@ class DeploymentEngine:
         slots = self._home_slots()
         free = list(range(len(slots)))
         centre = slots.mean(axis=0) if len(slots) else positions.mean(axis=0)
+        going: list[tuple[int, int]] = []  # (spare, its slot)
         for uav in sorted(spares, key=lambda u: math.dist(positions[u], centre)):
             if not free:
                 break
             d = [math.dist(positions[uav], slots[k]) for k in free]
-            k = free.pop(int(np.argmin(d)))
+            going.append((uav, free.pop(int(np.argmin(d)))))
+        if not going:
+            return
+        fields = self._fields_to(slots[[k for _, k in going]])
+        for (uav, k), to_slot in zip(going, fields, strict=True):
             self.goal[uav] = slots[k]
-            self.fields.set(uav, self._field_to(slots[k]))
+            self.fields.set(uav, to_slot)
             self._enter(uav, Phase.RETURN)
             self.log(t, "spare_return", uav, slot=_floats(slots[k]))
 
@@ -895,3 +898,5 @@ def warm_up(mission: Mission, start: np.ndarray) -> None:
     engine.planner.warm_up(start[:2])
     corridor = PathGraph(np.ones((3, 3), dtype=bool), engine.belief.resolution)
     corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])
+    corridor.distance(np.eye(3, dtype=bool))
+    corridor.distances_from(np.array([[0, 0], [2, 2]]))

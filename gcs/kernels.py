@@ -1333,3 +1333,80 @@ def count_nonzero_runs(
             if values[runs[k]]:
                 out[m] += 1
     return out
+
+
+# ----- distance fields (gcs.belief.PathGraph) on the same heaps ---------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _shortest_distances(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    lengths: np.ndarray,
+    sources: np.ndarray,
+    limit: float,
+    dist: np.ndarray,
+) -> None:
+    """Dijkstra from ``sources`` (all at 0) into ``dist`` (V,), inf beyond ``limit``.
+
+    A binary heap of (distance, node) with stale entries skipped. Each node's distance is the
+    least of its settled neighbours' distance plus the edge, whatever the order of equal
+    distances, so it is scipy's ``dijkstra(..., min_only=True, limit=limit)`` to the bit.
+    """
+    n = indptr.shape[0] - 1
+    dist[:] = np.inf
+    done = np.zeros(n, dtype=np.bool_)
+    capacity = indices.shape[0] + sources.shape[0] + 1
+    heap_d = np.empty(capacity)
+    heap_v = np.empty(capacity, dtype=np.int64)
+    size = 0
+    for s in sources:
+        if dist[s] != 0.0:
+            dist[s] = 0.0
+            size = _heap_push(heap_d, heap_v, size, 0.0, s)
+    while size > 0:
+        du, u, size = _heap_pop(heap_d, heap_v, size)
+        if done[u]:
+            continue
+        done[u] = True
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            if done[v]:
+                continue
+            nd = du + lengths[e]
+            if nd < dist[v] and nd <= limit:
+                dist[v] = nd
+                size = _heap_push(heap_d, heap_v, size, nd, v)
+
+
+@njit(cache=True, parallel=True)
+def distance_fields(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    lengths: np.ndarray,
+    sources: np.ndarray,
+    limit: float,
+) -> np.ndarray:
+    """One field (K, V) per source node of ``sources`` (K,), over numba's threads; a source
+    of −1 gives a field of inf."""
+    out = np.empty((sources.shape[0], indptr.shape[0] - 1))
+    for k in prange(sources.shape[0]):
+        if sources[k] < 0:
+            out[k] = np.inf
+        else:
+            _shortest_distances(indptr, indices, lengths, sources[k : k + 1], limit, out[k])
+    return out
+
+
+@njit(cache=True)
+def distance_field(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    lengths: np.ndarray,
+    sources: np.ndarray,
+    limit: float,
+) -> np.ndarray:
+    """The field (V,) from the nearest of ``sources`` (nodes, all at 0)."""
+    out = np.empty(indptr.shape[0] - 1)
+    _shortest_distances(indptr, indices, lengths, sources, limit, out)
+    return out

@@ -511,3 +511,38 @@ def test_stencil_shortlist_is_the_lazy_heapq_ranking(seed, shortlist):
     left = heap.size
     remaining = sorted(zip((-heap.values[:left]).tolist(), heap.keys[:left].tolist(), strict=True))
     assert remaining == sorted((-v, k) for v, k in reference)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    density=st.floats(0.0, 0.4),
+    n_sources=st.integers(1, 6),
+    limit=st.sampled_from([np.inf, 0.0, 1.3, 4.0]),
+)
+def test_distance_fields_are_scipys_dijkstra(seed, density, n_sources, limit):
+    """The compiled fields (one from many sources, and one per source in parallel) are
+    scipy's shortest paths to the bit, on a weighted grid with walls."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from gcs.belief import PathGraph
+
+    rng = np.random.default_rng(seed)
+    passable = rng.random((18, 23)) >= density
+    cost = 1.0 + 2.0 * rng.random(passable.shape)
+    graph = PathGraph(passable, 0.5, cost)
+    if graph.cells.size == 0:
+        return
+    nodes = rng.choice(graph.cells.size, size=min(n_sources, graph.cells.size), replace=False)
+    sources = np.zeros(passable.size, dtype=bool)
+    sources[graph.cells[nodes]] = True
+    ours = graph.distance(sources.reshape(passable.shape), limit=limit).ravel()[graph.cells]
+    theirs = dijkstra(graph.graph, directed=True, indices=nodes, min_only=True, limit=limit)
+    assert np.array_equal(ours, theirs)
+    cells = np.stack(np.divmod(graph.cells[nodes], passable.shape[1]), axis=1)
+    blocked = np.argwhere(~passable)[:1]  # a cell off the graph: a field of inf
+    fields = graph.distances_from(np.concatenate([cells, blocked]))
+    for k, node in enumerate(nodes):
+        one = dijkstra(graph.graph, directed=True, indices=node)
+        assert np.array_equal(fields[k].ravel()[graph.cells], one)
+    assert len(blocked) == 0 or np.isinf(fields[-1]).all()
