@@ -243,6 +243,24 @@ class BeliefMap:
             np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(ahead, dtype=float),
         )  # fmt: skip
 
+    def descent_waypoints(
+        self, fields: np.ndarray, layers: np.ndarray, positions: np.ndarray, steps: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where to aim (N, 2) to follow distance fields down, and the path distance (N,).
+
+        Each position descends ``steps`` cells of its field ``fields[layers[n]]`` (see
+        :func:`descend`) and aims at the farthest cell of that trail in sight, else the first:
+        aiming past a corner would press the UAV into the wall. The path distance is the
+        field's value where the UAV is, else the waypoint's plus the leg to it.
+        """
+        positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
+        return kernels.descent_waypoints(
+            fields, np.ascontiguousarray(layers, dtype=np.int64),
+            self.cells_of(positions).astype(np.int64), positions, steps, _NEIGHBOURS,
+            self.sight_clearance(), self.origin[0], self.origin[1], self.resolution / self.fine,
+            self.resolution,
+        )  # fmt: skip
+
     def coverable(self) -> np.ndarray:
         """Known-free cells whose centre is outside the solid raster: sight can reach them."""
         solid = self.solid()

@@ -25,7 +25,7 @@ from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from . import kernels, law
-from .belief import BeliefMap, PathGraph, descend
+from .belief import BeliefMap, PathGraph
 from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
 from .scenario import Mission
 from .visibility import DiscStencil
@@ -142,22 +142,22 @@ class ExplorationPaths:
         self.length[uav] = len(points)
         self.progress[uav] = 0
 
-    def aim(
-        self, uavs: np.ndarray, positions: np.ndarray, steps: int
+    def waypoints(
+        self, uavs: np.ndarray, positions: np.ndarray, steps: int, belief: BeliefMap
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Advance each UAV's progress to its nearest path point.
+        """Advance each UAV's progress to its nearest path point, and aim ahead.
 
-        Returns the next ``steps`` path points (U, steps, 2) and the path length still to go.
+        Returns the farthest of the next ``steps`` path points in sight (U, 2), else the next
+        one (aiming past a corner would press the UAV into the wall: the braking filter stops
+        it there, and the corner never gets turned), and the path length still to go (U,).
         """
-        last = self.length[uavs] - 1
-        window = np.minimum(self.progress[uavs, None] + np.arange(self.WINDOW), last[:, None])
-        rows = uavs[:, None]
-        gap = np.hypot(*(self.points[rows, window] - positions[:, None, :]).transpose(2, 0, 1))
-        here = window[np.arange(len(uavs)), np.argmin(gap, axis=1)]
-        self.progress[uavs] = here
-        ahead = np.minimum(here[:, None] + np.arange(1, steps + 1), last[:, None])
-        remaining = self.arc[uavs, last] - self.arc[uavs, here]
-        return self.points[uavs[:, None], ahead], remaining
+        return kernels.path_waypoints(
+            self.points, self.arc, self.length, self.progress,
+            np.ascontiguousarray(uavs, dtype=np.int64),
+            np.ascontiguousarray(positions, dtype=float), steps, self.WINDOW,
+            belief.sight_clearance(), belief.origin[0], belief.origin[1],
+            belief.resolution / belief.fine,
+        )  # fmt: skip
 
 
 @dataclass
@@ -461,8 +461,7 @@ class DeploymentEngine:
         if has_path.any():
             own = uavs[has_path]
             steps = max(1, round(LOOKAHEAD_M / self.belief.resolution))
-            ahead, remaining = self.paths.aim(own, positions[own], steps)
-            aim = self._in_sight(positions[own], ahead)
+            aim, remaining = self.paths.waypoints(own, positions[own], steps, self.belief)
             out[has_path] = law.traction_velocity(positions[own], aim, remaining, k_s)
         if (~has_path).any():
             # UAVs with no target of their own help with work nearby; the far frontier is
@@ -487,29 +486,11 @@ class DeploymentEngine:
 
     def _follow(self, layers: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """eq. 13 on distance fields: aim a few cells down each one's steepest descent."""
-        cells = self.belief.cells_of(positions)
         steps = max(1, round(LOOKAHEAD_M / self.belief.resolution))
-        trail = descend(self.fields.stack, layers, cells, steps)[:, 1:]
-        rows = np.arange(len(positions))
-        ahead = trail[
-            rows, self.belief.farthest_in_sight(positions, self.belief.cell_centres(trail))
-        ]
-        waypoints = self.belief.cell_centres(ahead)
-        stack = self.fields.stack
-        here = stack[layers, cells[:, 0], cells[:, 1]]
-        there = stack[layers, ahead[:, 0], ahead[:, 1]]
-        path = np.where(np.isfinite(here), here, there + np.hypot(*(waypoints - positions).T))
+        waypoints, path = self.belief.descent_waypoints(self.fields.stack, layers, positions, steps)
         return law.traction_velocity(
             positions, waypoints, path, self.params.coverage.traction_gain_per_s
         )
-
-    def _in_sight(self, positions: np.ndarray, ahead: np.ndarray) -> np.ndarray:
-        """The farthest of each row's points ahead (N, K, 2) in line of sight, else the first.
-
-        Aiming past a corner would press the UAV into the wall: the braking filter stops it
-        there, and the corner never gets turned.
-        """
-        return ahead[np.arange(len(ahead)), self.belief.farthest_in_sight(positions, ahead)]
 
     # ----- phase changes ---------------------------------------------------------------------
     def _land(self, t: float, uav: int, commands: Commands, **detail: object) -> None:
@@ -895,6 +876,8 @@ def warm_up(mission: Mission, start: np.ndarray) -> None:
     for t in (0.0, dt):
         engine.step(t, start, np.zeros_like(start), dt)
     engine.belief.line_of_sight(start[:1], start[-1:])
+    engine.paths.set(0, start[:2])
+    engine.paths.waypoints(np.array([0]), start[:1], 2, engine.belief)
     engine.planner.warm_up(start[:2])
     corridor = PathGraph(np.ones((3, 3), dtype=bool), engine.belief.resolution)
     corridor.allocate(np.array([[0, 0]]), np.eye(3, dtype=bool)[::-1])

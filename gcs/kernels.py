@@ -3,12 +3,6 @@
 Each kernel is a pure function of arrays, the loop form of an operation whose vectorised numpy
 form would allocate (rays × samples) or (scans × cells) temporaries on every call. The callers
 in :mod:`gcs.belief` document what they compute; these only say how.
-
-The scan, sight and sensing kernels (``mark_scans``, ``sense_and_pull``, ``exact_views``,
-``station_views``, ``stencil_views``) split their work over numba's threads: each task reads
-the inputs as they came and writes only its own slots, and the results are applied in the
-serial order, so they return what one thread would, to the last bit. The engine calls them
-from one thread only (numba's default thread pool is not for concurrent callers).
 """
 
 from __future__ import annotations
@@ -16,10 +10,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def mark_scans(
     free: np.ndarray,
     inside: np.ndarray,
@@ -57,15 +51,11 @@ def mark_scans(
     changes = 0
     fine_res = resolution / fine
     samples = math.ceil(join_m / (0.2 * fine_res)) + 1
-    n_scans, n_off = positions.shape[0], offsets.shape[0]
-    # Free cells, judged for every scan at once over numba's threads on the map as it was
-    # (reads only), then marked in scan order: the serial loop's map and count.
-    freed = np.zeros((n_scans, n_off), dtype=np.bool_)
-    for m in prange(n_scans):
+    for m in range(positions.shape[0]):
         px, py = positions[m, 0], positions[m, 1]
         cx = math.floor((px - origin_x) / resolution)
         cy = math.floor((py - origin_y) / resolution)
-        for s in range(n_off):
+        for s in range(offsets.shape[0]):
             iy = cy + offsets[s, 0]
             ix = cx + offsets[s, 1]
             if iy < 0 or ix < 0 or iy >= h or ix >= w or free[iy, ix] or not inside[iy, ix]:
@@ -77,22 +67,9 @@ def mark_scans(
             r0, r1, r2 = ranges[m, k], ranges[m, (k + 1) % sectors], ranges[m, (k - 1) % sectors]
             if math.isnan(r0) or math.isnan(r1) or math.isnan(r2):
                 continue  # an unknown sector vouches for nothing
-            freed[m, s] = dist < min(r0, r1, r2) - 0.05
-    for m in range(n_scans):
-        cx = math.floor((positions[m, 0] - origin_x) / resolution)
-        cy = math.floor((positions[m, 1] - origin_y) / resolution)
-        for s in range(n_off):
-            if freed[m, s] and not free[cy + offsets[s, 0], cx + offsets[s, 1]]:
-                free[cy + offsets[s, 0], cx + offsets[s, 1]] = True
+            if dist < min(r0, r1, r2) - 0.05:
+                free[iy, ix] = True
                 changes += 1
-    # Each sector's hit and the surface samples joining it to the next: found in parallel
-    # among cells not yet marked, then marked in scan, sector and sample order.
-    hits = np.full((n_scans, sectors), -1, dtype=np.int64)
-    marks = np.empty((n_scans, sectors * samples), dtype=np.int64)
-    n_marks = np.zeros(n_scans, dtype=np.int64)
-    for m in prange(n_scans):
-        px, py = positions[m, 0], positions[m, 1]
-        count = 0
         for k in range(sectors):
             r = ranges[m, k]
             if not r < max_range - 1e-6:  # nothing seen, or unknown (NaN)
@@ -103,7 +80,8 @@ def mark_scans(
             iy = math.floor((hy - origin_y) / resolution)
             ix = math.floor((hx - origin_x) / resolution)
             if 0 <= iy < h and 0 <= ix < w and not occupied[iy, ix]:
-                hits[m, k] = iy * w + ix
+                occupied[iy, ix] = True
+                changes += 1
             ax, ay = px + r * math.sin(b), py + r * math.cos(b)
             k2 = (k + 1) % sectors
             r2 = ranges[m, k2]
@@ -117,25 +95,10 @@ def mark_scans(
                 fy = math.floor((sy - origin_y) / fine_res)
                 fx = math.floor((sx - origin_x) / fine_res)
                 if 0 <= fy < fh and 0 <= fx < fw and not surface[fy, fx]:
-                    marks[m, count] = fy * fw + fx
-                    count += 1
-        n_marks[m] = count
-    flat_occupied = occupied.reshape(-1)
-    flat_surface = surface.reshape(-1)
-    for m in range(n_scans):
-        for k in range(sectors):
-            cell = hits[m, k]
-            if cell >= 0 and not flat_occupied[cell]:
-                flat_occupied[cell] = True
-                changes += 1
-        for j in range(n_marks[m]):
-            cell = marks[m, j]
-            if not flat_surface[cell]:
-                flat_surface[cell] = True
-                _bring_walls_closer(
-                    wall_cells, (cell // fw) // wall_step, (cell % fw) // wall_step, wall_cell,
-                    wall_cap,
-                )  # fmt: skip
+                    surface[fy, fx] = True
+                    _bring_walls_closer(
+                        wall_cells, fy // wall_step, fx // wall_step, wall_cell, wall_cap
+                    )
     return changes
 
 
@@ -216,7 +179,7 @@ def farthest_in_sight(
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def exact_views(
     clearance: np.ndarray,
     origin_x: float,
@@ -238,13 +201,12 @@ def exact_views(
     h, w = demand.shape
     n, n_off = positions.shape[0], offsets.shape[0]
     r2 = radius * radius
-    seen = np.zeros((n, n_off), dtype=np.bool_)
-    # One task per (position, slice of the stencil): a pick scores only a few positions.
-    slices = 8
-    for task in prange(n * slices):
-        m, part = task // slices, task % slices
+    flat = np.empty(n * n_off, dtype=np.int64)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    count = 0
+    for m in range(n):
         px, py = positions[m, 0], positions[m, 1]
-        for s in range(part, n_off, slices):
+        for s in range(n_off):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
             if iy < 0 or ix < 0 or iy >= h or ix >= w or demand[iy, ix] == 0:
@@ -253,20 +215,14 @@ def exact_views(
             ey = origin_y + (iy + 0.5) * resolution
             if (ex - px) ** 2 + (ey - py) ** 2 > r2:
                 continue
-            seen[m, s] = _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey)
-    flat = np.empty(n * n_off, dtype=np.int64)
-    starts = np.zeros(n + 1, dtype=np.int64)
-    count = 0
-    for m in range(n):
-        for s in range(n_off):
-            if seen[m, s]:
-                flat[count] = (cells[m, 0] + offsets[s, 0]) * w + cells[m, 1] + offsets[s, 1]
+            if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
+                flat[count] = iy * w + ix
                 count += 1
         starts[m + 1] = count
     return flat[:count], starts
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def station_views(
     clearance: np.ndarray,
     origin_x: float,
@@ -287,13 +243,14 @@ def station_views(
     """
     n, n_off = positions.shape[0], offsets.shape[0]
     width = known_free.shape[1]
-    # 0 unseen, 1 seen, 2 seen and supported; judged in parallel, gathered in stencil order.
-    view = np.zeros((n, n_off), dtype=np.int8)
-    slices = 8
-    for task in prange(n * slices):
-        m, part = task // slices, task % slices
+    seen = np.empty(n * n_off, dtype=np.int64)
+    core = np.empty(n * n_off, dtype=np.int64)
+    seen_starts = np.zeros(n + 1, dtype=np.int64)
+    core_starts = np.zeros(n + 1, dtype=np.int64)
+    n_seen = n_core = 0
+    for m in range(n):
         px, py = positions[m, 0], positions[m, 1]
-        for s in range(part, n_off, slices):
+        for s in range(n_off):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
             if not known_free[iy, ix]:
@@ -305,7 +262,8 @@ def station_views(
                 continue
             if not _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
                 continue
-            view[m, s] = 1
+            seen[n_seen] = iy * width + ix
+            n_seen += 1
             if dist > core_radius:
                 continue
             d = max(dist, 1e-9)
@@ -315,28 +273,14 @@ def station_views(
             ) and _segment_clear(
                 clearance, origin_x, origin_y, fine_res, px - sx, py - sy, ex - sx, ey - sy
             ):
-                view[m, s] = 2
-    seen = np.empty(n * n_off, dtype=np.int64)
-    core = np.empty(n * n_off, dtype=np.int64)
-    seen_starts = np.zeros(n + 1, dtype=np.int64)
-    core_starts = np.zeros(n + 1, dtype=np.int64)
-    n_seen = n_core = 0
-    for m in range(n):
-        for s in range(n_off):
-            if view[m, s] == 0:
-                continue
-            cell = (cells[m, 0] + offsets[s, 0]) * width + cells[m, 1] + offsets[s, 1]
-            seen[n_seen] = cell
-            n_seen += 1
-            if view[m, s] == 2:
-                core[n_core] = cell
+                core[n_core] = iy * width + ix
                 n_core += 1
         seen_starts[m + 1] = n_seen
         core_starts[m + 1] = n_core
     return seen[:n_seen], seen_starts, core[:n_core], core_starts
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def stencil_views(
     opaque: np.ndarray,
     known_free: np.ndarray,
@@ -360,13 +304,13 @@ def stencil_views(
     n, n_off = cells.shape[0], offsets.shape[0]
     width = opaque.shape[1]
     r2 = radius * radius
-    seen_at = np.empty((n, n_off), dtype=np.int64)  # each position's run, gathered after
-    counts = np.zeros(n, dtype=np.int64)
+    flat_seen = np.empty(n * n_off, dtype=np.int64)
+    starts = np.zeros(n + 1, dtype=np.int64)
     gains = np.zeros(n, dtype=np.int64)
-    for m in prange(n):
-        through = np.zeros(n_off, dtype=np.bool_)
+    through = np.zeros(n_off, dtype=np.bool_)
+    count = 0
+    for m in range(n):
         px, py = positions[m, 0], positions[m, 1]
-        count = gain = 0
         for s in range(n_off):
             iy = cells[m, 0] + offsets[s, 0]
             ix = cells[m, 1] + offsets[s, 1]
@@ -378,19 +322,12 @@ def stencil_views(
             dy = origin_y + (iy + 0.5) * resolution - py
             if dx * dx + dy * dy > r2:
                 continue
-            seen_at[m, count] = iy * width + ix
+            flat_seen[count] = iy * width + ix
             count += 1
             if demand[iy, ix] > 0:
-                gain += 1
-        counts[m] = count
-        gains[m] = gain
-    starts = np.zeros(n + 1, dtype=np.int64)
-    for m in range(n):
-        starts[m + 1] = starts[m] + counts[m]
-    flat_seen = np.empty(starts[n], dtype=np.int64)
-    for m in range(n):
-        flat_seen[starts[m] : starts[m + 1]] = seen_at[m, : counts[m]]
-    return flat_seen, starts, gains
+                gains[m] += 1
+        starts[m + 1] = count
+    return flat_seen[:count], starts, gains
 
 
 @njit(cache=True)
@@ -444,7 +381,7 @@ def relax_closing_speeds(
         v += dv
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def sense_and_pull(
     gamma: np.ndarray,
     opaque: np.ndarray,
@@ -500,15 +437,12 @@ def sense_and_pull(
     g_scale = peak / (r2 * r2)
     cell_area = resolution * resolution
     out = np.zeros((n_uav, 2))
-    # Each UAV's additions in its own run, applied in UAV order after: the same sums as one
-    # UAV after another.
-    added_idx = np.empty((n_uav, n_off), dtype=np.int64)
-    added_val = np.empty((n_uav, n_off))
-    added = np.zeros(n_uav, dtype=np.int64)
+    through = np.zeros(n_off, dtype=np.bool_)
+    added_idx = np.empty(n_uav * n_off, dtype=np.int64)
+    added_val = np.empty(n_uav * n_off)
+    count = 0
     width = gamma.shape[1]
-    for a in prange(n_uav):
-        through = np.zeros(n_off, dtype=np.bool_)
-        count = 0
+    for a in range(n_uav):
         cy, cx = cells[a, 0], cells[a, 1]
         px, py = positions[a, 0], positions[a, 1]
         vx = 0.0
@@ -526,8 +460,8 @@ def sense_and_pull(
             if d2 > r2:
                 continue
             if accumulate:
-                added_idx[a, count] = iy * width + ix
-                added_val[a, count] = dt * g_scale * (d2 - r2) * (d2 - r2)
+                added_idx[count] = iy * width + ix
+                added_val[count] = dt * g_scale * (d2 - r2) * (d2 - r2)
                 count += 1
             if not pulls[a]:
                 continue
@@ -541,11 +475,9 @@ def sense_and_pull(
             vy += f * dy
         out[a, 0] = k_c * cell_area * vx
         out[a, 1] = k_c * cell_area * vy
-        added[a] = count
     flat = gamma.reshape(-1)
-    for a in range(n_uav):
-        for k in range(added[a]):
-            flat[added_idx[a, k]] += added_val[a, k]
+    for k in range(count):
+        flat[added_idx[k]] += added_val[k]
     return out
 
 
@@ -688,6 +620,100 @@ def descend(
                 y, x, value = by, bx, best
             trail[n, k + 1, 0], trail[n, k + 1, 1] = y, x
     return trail
+
+
+@njit(cache=True)
+def descent_waypoints(
+    fields: np.ndarray,
+    layers: np.ndarray,
+    cells: np.ndarray,
+    positions: np.ndarray,
+    steps: int,
+    neighbours: np.ndarray,
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    resolution: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Waypoints (N, 2) and path distances (N,) for following fields down (eq. 13).
+
+    Each row descends ``steps`` cells from its cell (``descend``) and aims at the farthest
+    cell centre of that trail in sight (``farthest_in_sight``; the first if none is). The
+    path distance is the field's value at the row's cell, or, where that is not finite
+    (a UAV in a cell off the graph), the waypoint's value plus the straight leg to it.
+    """
+    trail = descend(fields, layers, cells, steps, neighbours)
+    n = positions.shape[0]
+    waypoints = np.empty((n, 2))
+    path = np.empty(n)
+    for m in range(n):
+        px, py = positions[m, 0], positions[m, 1]
+        at = 1
+        for k in range(steps, 0, -1):
+            ex = (trail[m, k, 1] + 0.5) * resolution + origin_x
+            ey = (trail[m, k, 0] + 0.5) * resolution + origin_y
+            if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
+                at = k
+                break
+        ay, ax = trail[m, at, 0], trail[m, at, 1]
+        wx = (ax + 0.5) * resolution + origin_x
+        wy = (ay + 0.5) * resolution + origin_y
+        waypoints[m, 0], waypoints[m, 1] = wx, wy
+        here = fields[layers[m], cells[m, 0], cells[m, 1]]
+        if math.isfinite(here):
+            path[m] = here
+        else:
+            path[m] = np.float64(fields[layers[m], ay, ax]) + math.hypot(wx - px, wy - py)
+    return waypoints, path
+
+
+@njit(cache=True)
+def path_waypoints(
+    points: np.ndarray,
+    arc: np.ndarray,
+    length: np.ndarray,
+    progress: np.ndarray,
+    uavs: np.ndarray,
+    positions: np.ndarray,
+    steps: int,
+    window: int,
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Waypoints (U, 2) and path length still to go (U,) along each UAV's own path.
+
+    Progress (in place) moves to the nearest of the next ``window`` path points (the first
+    on a tie); the waypoint is the farthest of the ``steps`` points after it in sight
+    (``farthest_in_sight``; the first if none is), the path ending in its last point.
+    """
+    n = uavs.shape[0]
+    waypoints = np.empty((n, 2))
+    remaining = np.empty(n)
+    for m in range(n):
+        u = uavs[m]
+        px, py = positions[m, 0], positions[m, 1]
+        last = length[u] - 1
+        here, best = min(progress[u], last), np.inf
+        for k in range(window):
+            j = min(progress[u] + k, last)
+            gap = math.hypot(points[u, j, 0] - px, points[u, j, 1] - py)
+            if gap < best:
+                here, best = j, gap
+        progress[u] = here
+        remaining[m] = arc[u, last] - arc[u, here]
+        at = min(here + 1, last)
+        for k in range(steps, 0, -1):
+            j = min(here + k, last)
+            if _segment_clear(
+                clearance, origin_x, origin_y, fine_res, px, py, points[u, j, 0], points[u, j, 1]
+            ):
+                at = j
+                break
+        waypoints[m, 0], waypoints[m, 1] = points[u, at, 0], points[u, at, 1]
+    return waypoints, remaining
 
 
 # ----- UAV interactions (gcs.law, eq. 15–20, keep right, the braking filter) --------------------
@@ -1338,7 +1364,7 @@ def count_nonzero_runs(
 # ----- distance fields (gcs.belief.PathGraph) on the same heaps ---------------------------------
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _shortest_distances(
     indptr: np.ndarray,
     indices: np.ndarray,
@@ -1379,7 +1405,7 @@ def _shortest_distances(
                 size = _heap_push(heap_d, heap_v, size, nd, v)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def distance_fields(
     indptr: np.ndarray,
     indices: np.ndarray,
@@ -1387,10 +1413,10 @@ def distance_fields(
     sources: np.ndarray,
     limit: float,
 ) -> np.ndarray:
-    """One field (K, V) per source node of ``sources`` (K,), over numba's threads; a source
-    of −1 gives a field of inf."""
+    """One field (K, V) per source node of ``sources`` (K,); a source of −1 gives a field of
+    inf."""
     out = np.empty((sources.shape[0], indptr.shape[0] - 1))
-    for k in prange(sources.shape[0]):
+    for k in range(sources.shape[0]):
         if sources[k] < 0:
             out[k] = np.inf
         else:

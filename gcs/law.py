@@ -480,6 +480,40 @@ def interaction_step(
     by operation.
     """
     positions = np.ascontiguousarray(positions, dtype=float)
+    reach, constants = _interaction_constants(
+        repulsion, alignment, shill, braking, v_max, a_max, dt, keep_right_reach, keep_right_speed
+    )
+    return kernels.interaction_step(
+        positions,
+        np.ascontiguousarray(velocities, dtype=float),
+        np.ascontiguousarray(goal, dtype=float),
+        np.ascontiguousarray(steered, dtype=bool),
+        np.ascontiguousarray(obstacle_points, dtype=float),
+        np.ascontiguousarray(obstacle_valid, dtype=bool),
+        np.ascontiguousarray(wall_terms, dtype=bool),
+        neighbour_pairs(positions, reach),
+        *constants,
+        BRAKING_ITERATIONS,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _interaction_constants(
+    repulsion: RepulsionParams,
+    alignment: AlignmentParams,
+    shill: ShillParams,
+    braking: BrakingParams,
+    v_max: float,
+    a_max: float,
+    dt: float,
+    keep_right_reach: float,
+    keep_right_speed: float,
+) -> tuple[float, tuple[tuple[float, ...], ...]]:
+    """The neighbour reach and the kernel's parameter tuples, the same every tick.
+
+    All floats whatever the inputs' types: one compiled signature, so no compile mid-flight
+    (see braking_filter).
+    """
     brake_reach = braking.uav_separation_m + braking_distance(
         2 * v_max, braking.accel_m_s2, braking.gain_per_s
     )
@@ -489,17 +523,7 @@ def interaction_step(
         + braking_distance(2 * v_max, alignment.braking_accel_m_s2, alignment.braking_gain_per_s),
     )
     reach = max(interaction_reach(repulsion, alignment, braking, v_max), keep_right_reach)
-    # Contiguous, of fixed dtypes and all-float tuples whatever the pair count: one compiled
-    # signature, so no compile mid-flight (see braking_filter).
-    return kernels.interaction_step(
-        positions,
-        np.ascontiguousarray(velocities, dtype=float),
-        np.ascontiguousarray(goal, dtype=float),
-        np.ascontiguousarray(steered, dtype=bool),
-        np.ascontiguousarray(obstacle_points, dtype=float),
-        np.ascontiguousarray(obstacle_valid, dtype=bool),
-        np.ascontiguousarray(wall_terms, dtype=bool),
-        np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64),
+    constants = (
         (float(keep_right_reach), float(keep_right_speed)),
         (
             float(repulsion.uav_range_m),
@@ -529,5 +553,5 @@ def interaction_step(
             float(braking.accel_m_s2),
             float(braking.gain_per_s),
         ),
-        BRAKING_ITERATIONS,
     )
+    return float(reach), constants

@@ -84,20 +84,10 @@ def _one(scenario: str, seed: int, uavs: int | None) -> dict:
     return simulate(load_world(scenario), seed=seed, uavs=uavs).summary
 
 
-def _one_thread_each() -> None:
-    """The sweep runs a seed per core: the engine's compiled kernels keep to one thread."""
-    import numba
-
-    numba.set_num_threads(1)
-
-
 def _sweep(args: argparse.Namespace) -> int:
     summaries: list[dict] = []
-    jobs = max(1, args.jobs)
     with (
-        ProcessPoolExecutor(
-            max_workers=jobs, initializer=_one_thread_each if jobs > 1 else None
-        ) as pool,
+        ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool,
         Progress(
             TextColumn(f"{args.scenario} seeds"),
             BarColumn(),

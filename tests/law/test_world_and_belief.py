@@ -224,7 +224,7 @@ def test_wall_distance_kept_up_to_date_matches_ground_truth():
         stepwise.wall_distance()
     at_once = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72, cap)
     at_once.integrate_scans(spots, world.scan(spots))
-    # Scans judged in parallel mark what one scan after another does.
+    # Scans marked together mark what one scan after another does.
     for layer in ("free", "occupied", "surface"):
         assert np.array_equal(getattr(stepwise, layer), getattr(at_once, layer)), layer
     assert np.array_equal(stepwise.wall_distance(), at_once.wall_distance())
@@ -360,6 +360,78 @@ def test_descend_follows_the_steepest_neighbour_until_none_is_lower():
     assert tuple(trail[2, -1]) == (12, 20)  # reaches the source, and stays
     values = fields[0][trail[0, :, 0], trail[0, :, 1]]
     assert np.all(np.diff(values) < 0)  # strictly downhill round the wall
+
+
+def test_descent_waypoints_aim_down_the_trail_as_far_as_sight_allows(explored_small):
+    """The compiled waypoints are the trail (descend), the farthest of it in sight
+    (farthest_in_sight) and the field's path distance, as their array forms compose them."""
+    from gcs.belief import PathGraph, descend
+
+    world, belief = explored_small
+    passable = belief.known_free & ~belief.occupied
+    graph = PathGraph(passable, belief.resolution)
+    rng = np.random.default_rng(5)
+    sources = np.zeros_like(passable)
+    sources[tuple(np.argwhere(passable)[rng.integers(0, passable.sum())])] = True
+    fields = np.stack([graph.distance(sources), graph.distance(np.roll(sources, 9, axis=1))])
+    fields = fields.astype(np.float32)
+    positions = rng.uniform(0.3, 19.7, (80, 2))
+    positions = positions[world.clearance(positions) > 0.1]
+    layers = rng.integers(0, 2, len(positions))
+    steps = 16  # 8 m trails: some bend round the pillar
+    waypoints, path = belief.descent_waypoints(fields, layers, positions, steps)
+
+    cells = belief.cells_of(positions)
+    trail = descend(fields, layers, cells, steps)[:, 1:]
+    ahead = trail[
+        np.arange(len(positions)), belief.farthest_in_sight(positions, belief.cell_centres(trail))
+    ]
+    expect = belief.cell_centres(ahead)
+    here = fields[layers, cells[:, 0], cells[:, 1]]
+    there = fields[layers, ahead[:, 0], ahead[:, 1]]
+    expect_path = np.where(np.isfinite(here), here, there + np.hypot(*(expect - positions).T))
+    assert np.array_equal(waypoints, expect)
+    assert np.array_equal(path, expect_path)
+    assert (ahead != trail[:, -1]).any(axis=1).any()  # sight cuts some trails short
+    assert not np.isfinite(here).all()  # and some UAVs are in cells off the graph
+
+
+def test_path_waypoints_track_progress_and_aim_as_far_as_sight_allows(explored_small):
+    """Own-path following: progress to the nearest of the next points, then the farthest of
+    the points ahead in sight, against the array form of the same rule."""
+    from gcs.deployment import ExplorationPaths
+
+    _, belief = explored_small
+    rng = np.random.default_rng(2)
+    n, steps = 12, 5
+    paths = ExplorationPaths(n)
+    for uav in range(n):  # L-shaped paths round the pillar (x 12–13.5, y 11–12.5), of all lengths
+        shift = np.array([0.0, rng.uniform(-0.3, 0.3)])
+        along = np.column_stack([np.arange(9.0, 14.6, 0.5), np.full(12, 10.4)])
+        up = np.column_stack([np.full(8, 14.6), np.arange(10.9, 14.6, 0.5)])
+        points = np.concatenate([along, up])[: rng.integers(2, 21)]
+        paths.set(uav, points + shift)
+    paths.progress[:] = rng.integers(4, 10, n)
+    uavs = rng.permutation(n)[:9]
+    positions = paths.points[uavs, np.minimum(9, paths.length[uavs] - 1)] + rng.normal(
+        0, 0.4, (9, 2)
+    )
+
+    last = paths.length[uavs] - 1
+    window = np.minimum(paths.progress[uavs, None] + np.arange(paths.WINDOW), last[:, None])
+    gap = np.hypot(*(paths.points[uavs[:, None], window] - positions[:, None]).transpose(2, 0, 1))
+    here = window[np.arange(len(uavs)), np.argmin(gap, axis=1)]
+    ahead = paths.points[
+        uavs[:, None], np.minimum(here[:, None] + np.arange(1, steps + 1), last[:, None])
+    ]
+    expect = ahead[np.arange(len(uavs)), belief.farthest_in_sight(positions, ahead)]
+    expect_remaining = paths.arc[uavs, last] - paths.arc[uavs, here]
+
+    aim, remaining = paths.waypoints(uavs, positions, steps, belief)
+    assert np.array_equal(aim, expect)
+    assert np.array_equal(remaining, expect_remaining)
+    assert np.array_equal(paths.progress[uavs], here)
+    assert (expect != ahead[:, -1]).any()  # the pillar cuts some aims short
 
 
 def test_path_graph_moves_their_lengths_and_no_corner_cutting():
