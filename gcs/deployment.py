@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Generator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -43,6 +44,7 @@ STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a
 # path fields) costs a few ms on the paper floor, 20 ms at most.
 PLAN_STEPS_PER_TICK = 3
 PATHS_PER_STEP = 3
+_FIELD_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="site fields")
 
 
 class Phase(Enum):
@@ -704,12 +706,34 @@ class DeploymentEngine:
             self.belief.snapshot_sight()
             self.planner.refresh_views()
             yield
-        sites = yield from self.planner.plan(allowed, cramped, max_sites, t)
-        fields: list[np.ndarray] = []
+        # Each site's field is traced as soon as it is picked, on a worker thread while the
+        # law ticks on (the Dijkstra kernel releases the GIL); it is used if the map has not
+        # changed by the field steps, else traced again there.
+        early: dict[int, tuple[PathGraph, Future[np.ndarray]]] = {}
+        planning = self.planner.plan(allowed, cramped, max_sites, t)
+        while True:
+            try:
+                picked = next(planning)
+            except StopIteration as finished:
+                sites: list[Site] = finished.value
+                break
+            if picked is not None:
+                cells = self.belief.cells_of(picked.position)
+                early[picked.index] = (
+                    self._graph,
+                    _FIELD_WORKER.submit(self._graph.distances_from, cells),
+                )
+            yield
+        fields = []
         for lo in range(0, len(sites), PATHS_PER_STEP):
             if lo:
                 yield
-            fields.extend(self._fields_to([s.position for s in sites[lo : lo + PATHS_PER_STEP]]))
+            for site in sites[lo : lo + PATHS_PER_STEP]:
+                graph, traced = early.get(site.index, (None, None))
+                if graph is self._graph:
+                    fields.append(traced.result()[0])
+                else:
+                    fields.append(self._fields_to(site.position)[0])
         return _Plan(sites, fields)
 
     def _advance_plan(self, t: float, positions: np.ndarray) -> None:

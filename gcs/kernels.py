@@ -1364,7 +1364,7 @@ def count_nonzero_runs(
 # ----- distance fields (gcs.belief.PathGraph) on the same heaps ---------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _shortest_distances(
     indptr: np.ndarray,
     indices: np.ndarray,
@@ -1405,7 +1405,7 @@ def _shortest_distances(
                 size = _heap_push(heap_d, heap_v, size, nd, v)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def distance_fields(
     indptr: np.ndarray,
     indices: np.ndarray,
@@ -1414,7 +1414,7 @@ def distance_fields(
     limit: float,
 ) -> np.ndarray:
     """One field (K, V) per source node of ``sources`` (K,); a source of −1 gives a field of
-    inf."""
+    inf. Releases the GIL: the engine traces a plan's fields on a worker thread."""
     out = np.empty((sources.shape[0], indptr.shape[0] - 1))
     for k in range(sources.shape[0]):
         if sources[k] < 0:

@@ -226,11 +226,12 @@ class StationPlanner:
 
     def plan(
         self, allowed: np.ndarray, cramped: np.ndarray, max_sites: int, t: float
-    ) -> Generator[None, None, list[Site]]:
+    ) -> Generator[Site | None, None, list[Site]]:
         """Add up to ``max_sites`` greedy sites on ``allowed`` cells, then on ``cramped`` ones.
 
-        A generator that yields after every pick and every batch of candidates ranked, and
-        returns the new sites, so the caller can spread a large plan over several law ticks.
+        A generator that yields the new site after every pick and None after every batch of
+        candidates ranked, and returns the new sites, so the caller can spread a large plan
+        over several law ticks.
 
         ``allowed`` cells leave room for UAVs to pass a hovering one; ``cramped`` cells (by a
         wall, behind furniture) are used only for cover nothing else can give.
@@ -279,7 +280,7 @@ class StationPlanner:
                 pool.drop_near(site.position, spacing)
                 self._stamp_spacing(crowded, site.position, spacing)
                 yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
-                yield
+                yield site
             if len(new) >= max_sites or not flat_demand.any():
                 break
         return new
