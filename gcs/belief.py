@@ -60,9 +60,11 @@ class BeliefMap:
             grid.origin[0] - pad * grid.resolution,
             grid.origin[1] - pad * grid.resolution,
         )
-        self._origin_yx = np.array(self.origin[::-1])
         self._origin_xy = np.array(self.origin)
-        self._last_cell = np.array(self.shape) - 1
+        self._cell_frame = (
+            float(self.origin[1]), float(self.origin[0]), float(self.resolution),
+            int(self.shape[0] - 1), int(self.shape[1] - 1),
+        )  # fmt: skip
         centres = self.centres()
         self.inside = shapely.contains_xy(shapely.Polygon(area), centres[..., 0], centres[..., 1])
         self.free = np.zeros(self.shape, dtype=bool)
@@ -99,11 +101,10 @@ class BeliefMap:
 
     def cells_of(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) padded [iy, ix] of points (N, 2), clipped into the array."""
-        p = np.asarray(points, dtype=float).reshape(-1, 2)
-        # Called thousands of times a run on a few points: one array op per step.
-        cells = np.floor((p[:, ::-1] - self._origin_yx) / self.resolution).astype(np.intp)
-        np.maximum(cells, 0, out=cells)  # two ufuncs: np.clip's dispatch costs more than both
-        return np.minimum(cells, self._last_cell, out=cells)
+        # Called thousands of times a run on a few points: one compiled call.
+        return kernels.cells_of(
+            np.ascontiguousarray(points, dtype=float).reshape(-1, 2), *self._cell_frame
+        )
 
     def cell_centres(self, cells: np.ndarray) -> np.ndarray:
         """(..., 2) x, y of the centres of padded cells (..., 2) [iy, ix]."""
@@ -300,11 +301,7 @@ class PathGraph:
         )
         # Both directions stored, so dijkstra runs directed and does not symmetrise it per call.
         self.graph = csr_matrix((lengths, indices, indptr), shape=(flat.size, flat.size))
-        self._csr = (
-            self.graph.indptr.astype(np.int64),
-            self.graph.indices.astype(np.int64),
-            self.graph.data.astype(float),
-        )
+        self._csr = (indptr, indices, lengths)  # as the kernels take them
 
     def nodes_at(self, cells: np.ndarray) -> np.ndarray:
         """Graph node of each cell (N, 2), or of its nearest passable cell: UAVs hugging a wall

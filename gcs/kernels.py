@@ -103,6 +103,28 @@ def mark_scans(
 
 
 @njit(cache=True)
+def _cell_index(coordinate: float, origin: float, resolution: float, last: int) -> int:
+    f = np.floor((coordinate - origin) / resolution)
+    if not (-9.2e18 < f < 9.2e18):  # NaN, ±inf: numpy's cast gives INT_MIN, clipped to 0
+        return 0
+    return min(max(int(f), 0), last)
+
+
+@njit(cache=True)
+def cells_of(
+    points: np.ndarray, origin_y: float, origin_x: float, resolution: float, last_y: int,
+    last_x: int,
+) -> np.ndarray:  # fmt: skip
+    """Cells (N, 2) [iy, ix] of points (N, 2) x, y: floor((p − origin) / resolution), clipped
+    into [0, last]."""
+    out = np.empty((points.shape[0], 2), dtype=np.int64)
+    for m in range(points.shape[0]):
+        out[m, 0] = _cell_index(points[m, 1], origin_y, resolution, last_y)
+        out[m, 1] = _cell_index(points[m, 0], origin_x, resolution, last_x)
+    return out
+
+
+@njit(cache=True)
 def _segment_clear(
     clearance: np.ndarray,
     origin_x: float,
@@ -421,18 +443,18 @@ def sense_and_pull(
     for s in range(n_off):
         reach = max(reach, abs(offsets[s, 0]), abs(offsets[s, 1]))
     lo_y, lo_x = lo_y - reach, lo_x - reach
-    nearest = np.full((max(hi_y + reach - lo_y, 0), max(hi_x + reach - lo_x, 0)), 2**62)
-    owner = np.full(nearest.shape, -1, dtype=np.int64)
+    # The least (squared offset, UAV) of each cell as one key d2·A + a: a tie in d2 goes to
+    # the lower index.
+    owner_key = np.full((max(hi_y + reach - lo_y, 0), max(hi_x + reach - lo_x, 0)), 2**62)
     for a in range(n_uav):
         if not pulls[a]:
             continue
         for s in range(n_off):
             oy = cells[a, 0] + offsets[s, 0] - lo_y
             ox = cells[a, 1] + offsets[s, 1] - lo_x
-            d2 = offsets[s, 0] ** 2 + offsets[s, 1] ** 2
-            if d2 < nearest[oy, ox]:  # strict: a tie goes to the lower index
-                nearest[oy, ox] = d2
-                owner[oy, ox] = a
+            key = (offsets[s, 0] ** 2 + offsets[s, 1] ** 2) * n_uav + a
+            if key < owner_key[oy, ox]:
+                owner_key[oy, ox] = key
     r2 = radius * radius
     g_scale = peak / (r2 * r2)
     cell_area = resolution * resolution
@@ -465,7 +487,8 @@ def sense_and_pull(
                 count += 1
             if not pulls[a]:
                 continue
-            if owner[iy - lo_y, ix - lo_x] != a:
+            key = (offsets[s, 0] ** 2 + offsets[s, 1] ** 2) * n_uav + a
+            if owner_key[iy - lo_y, ix - lo_x] != key:
                 continue
             x = c0 - gamma[iy, ix]
             if x <= 0.0:

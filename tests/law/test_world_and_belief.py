@@ -618,3 +618,25 @@ def test_distance_fields_are_scipys_dijkstra(seed, density, n_sources, limit):
         one = dijkstra(graph.graph, directed=True, indices=node)
         assert np.array_equal(fields[k].ravel()[graph.cells], one)
     assert len(blocked) == 0 or np.isinf(fields[-1]).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    points=st.lists(
+        st.tuples(
+            st.one_of(st.floats(-50, 120), st.sampled_from([np.nan, np.inf, -np.inf, 1e30])),
+            st.one_of(st.floats(-50, 120), st.just(np.nan)),
+        ),
+        max_size=30,
+    )
+)
+def test_cells_of_is_the_clipped_floor(points):
+    """Cells of points are floor((p − origin) / resolution) clipped into the grid, as the
+    array form gives them, NaN and infinities included (numpy casts those to INT_MIN)."""
+    _, mission = load_scenario("small")
+    belief = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    p = np.array(points, dtype=float).reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        expect = np.floor((p[:, ::-1] - belief.origin[::-1]) / belief.resolution).astype(np.intp)
+    expect = np.minimum(np.maximum(expect, 0), np.array(belief.shape) - 1)
+    assert np.array_equal(belief.cells_of(p), expect)
