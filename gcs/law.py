@@ -60,6 +60,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import kernels
 from .scenario import (
@@ -204,16 +205,16 @@ def traction_velocity(
 def neighbour_pairs(
     positions: np.ndarray, cutoff: float, candidates: np.ndarray | None = None
 ) -> np.ndarray:
-    """(P, 2) index pairs i < j within ``cutoff``, or closer than it among ``candidates``.
+    """(P, 2) index pairs i < j closer than ``cutoff``, among ``candidates`` pairs if given.
 
-    Without candidates the pairs come sorted from a cell-list search
-    (``gcs.kernels.close_pairs``), so one query for a wide cutoff can serve every narrower one
-    through ``candidates``.
+    One k-d tree query for a wide cutoff can serve every narrower one through ``candidates``.
     """
     if candidates is not None:
         gap = positions[candidates[:, 0]] - positions[candidates[:, 1]]
         return candidates[np.hypot(gap[:, 0], gap[:, 1]) < cutoff]
-    return kernels.close_pairs(np.ascontiguousarray(positions, dtype=float), float(cutoff))
+    if len(positions) < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    return cKDTree(positions).query_pairs(cutoff, output_type="ndarray")
 
 
 def pairwise_repulsion(
@@ -475,7 +476,7 @@ def interaction_step(
     saturates the sum against the measured ``velocities``; ``braking_filter`` has the last
     word. UAVs not ``steered`` count as still for alignment and are commanded zero; obstacle
     repulsion and shill alignment act only on the ``wall_terms`` UAVs, the braking filter
-    keeps every steered UAV clear of walls. One neighbour query serves every pairwise term; the
+    keeps every steered UAV clear of walls. One k-d tree query serves every pairwise term; the
     rest runs in the loop forms of :mod:`gcs.kernels`, which follow these functions operation
     by operation.
     """
@@ -491,7 +492,7 @@ def interaction_step(
         np.ascontiguousarray(obstacle_points, dtype=float),
         np.ascontiguousarray(obstacle_valid, dtype=bool),
         np.ascontiguousarray(wall_terms, dtype=bool),
-        neighbour_pairs(positions, reach),
+        np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64),
         *constants,
         BRAKING_ITERATIONS,
     )

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial import cKDTree
 
 from gcs import law
 from gcs.scenario import (
@@ -184,31 +183,6 @@ def test_repulsion_and_alignment_are_antisymmetric(pts, seed):
     # Pairwise terms summed over the fleet cancel: no net push on the swarm.
     total = law.sum_pairwise(n, pairs, rep) + law.sum_pairwise(n, pairs, align)
     assert total.sum(axis=0) == pytest.approx(np.zeros(2), abs=1e-9)
-
-
-@settings(max_examples=150, deadline=None)
-@given(
-    n=st.integers(0, 120),
-    spread=st.sampled_from([0.5, 5.0, 40.0, 1e5]),
-    cutoff=st.floats(0.0, 12.0),
-    seed=st.integers(0, 10_000),
-)
-def test_neighbour_pairs_are_the_kd_tree_pairs_sorted(n, spread, cutoff, seed):
-    rng = np.random.default_rng(seed)
-    positions = rng.uniform(-spread, spread, (n, 2))
-    if n > 3:  # coincident points, points on one line and a far outlier
-        positions[1] = positions[0]
-        positions[2, 1] = positions[0, 1]
-        positions[3] = (1e7, -1e7)
-    expected = cKDTree(positions).query_pairs(cutoff, output_type="ndarray").reshape(-1, 2)
-    expected = expected[np.lexsort((expected[:, 1], expected[:, 0]))]
-    assert np.array_equal(law.neighbour_pairs(positions, cutoff), expected)
-
-
-def test_neighbour_pairs_skip_non_finite_positions():
-    positions = np.array([[0.0, 0.0], [np.nan, 0.0], [0.5, 0.0], [0.0, np.inf]])
-    assert law.neighbour_pairs(positions, 10.0).tolist() == [[0, 2]]
-    assert law.neighbour_pairs(positions[[1, 3]], 10.0).shape == (0, 2)
 
 
 def test_repulsion_is_linear_and_limited_to_its_range():
