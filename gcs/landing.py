@@ -375,7 +375,7 @@ class _CandidatePool:
         # The last heap each cell's candidate is in; REQUIRED_VIEWS where there is none to move.
         self.level = np.full(size, REQUIRED_VIEWS, dtype=np.int8)
         self.exact_bound: dict[int, int] = {}  # last exact gain of candidates scored so far
-        self.useless: set[int] = set()  # exact gain 0: demand only shrinks, so for good
+        self.useless = np.zeros(size, dtype=bool)  # exact gain 0: demand only shrinks, for good
         self._demand_version = 0  # bumped by demand_shrank
         self._scored_at: dict[int, int] = {}  # candidate → demand version of its exact gain
 
@@ -384,9 +384,7 @@ class _CandidatePool:
     ) -> Generator[None, None, None]:
         """Rank the new ``cells`` by their stencil gain, yielding after each batch."""
         keys = cells[:, 0] * self.width + cells[:, 1]
-        fresh = np.array(
-            [k not in self.members and k not in self.useless for k in keys.tolist()], dtype=bool
-        )
+        fresh = ~self.alive[keys] & ~self.useless[keys]
         if not fresh.any():
             return
         cells, keys = cells[fresh], keys[fresh]
@@ -501,4 +499,4 @@ class _CandidatePool:
             else:
                 self.exact_bound.pop(key, None)
                 self._drop(key)
-                self.useless.add(key)
+                self.useless[key] = True
