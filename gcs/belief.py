@@ -324,8 +324,9 @@ class PathGraph:
         return out.reshape(self.shape)
 
     def distances_from(self, cells: np.ndarray) -> np.ndarray:
-        """One geodesic distance field (K, H, W) from each cell (K, 2), computed in parallel;
-        inf throughout for a cell that is not passable."""
+        """One geodesic distance field (K, H, W) from each cell (K, 2); inf throughout for a
+        cell that is not passable. The kernel releases the GIL: a worker thread can trace
+        fields while the law ticks on."""
         cells = np.asarray(cells, dtype=np.intp).reshape(-1, 2)
         nodes = self.node_of[cells[:, 0] * self.shape[1] + cells[:, 1]].astype(np.int64)
         out = np.full((len(cells), int(np.prod(self.shape))), np.inf)

@@ -191,14 +191,29 @@ def farthest_in_sight(
     from a[n] (``_segment_clear``), else 0."""
     out = np.zeros(a.shape[0], dtype=np.int64)
     for n in range(a.shape[0]):
-        for k in range(ahead.shape[1] - 1, -1, -1):
-            if _segment_clear(
-                clearance, origin_x, origin_y, fine_res,
-                a[n, 0], a[n, 1], ahead[n, k, 0], ahead[n, k, 1],
-            ):  # fmt: skip
-                out[n] = k
-                break
+        out[n] = _farthest_clear(
+            clearance, origin_x, origin_y, fine_res, a[n, 0], a[n, 1], ahead[n]
+        )
     return out
+
+
+@njit(cache=True)
+def _farthest_clear(
+    clearance: np.ndarray,
+    origin_x: float,
+    origin_y: float,
+    fine_res: float,
+    ax: float,
+    ay: float,
+    points: np.ndarray,
+) -> int:
+    """Index of the last of ``points`` (K, 2) with a clear segment from (ax, ay), else 0."""
+    for k in range(points.shape[0] - 1, -1, -1):
+        if _segment_clear(
+            clearance, origin_x, origin_y, fine_res, ax, ay, points[k, 0], points[k, 1]
+        ):
+            return k
+    return 0
 
 
 @njit(cache=True)
@@ -670,15 +685,13 @@ def descent_waypoints(
     n = positions.shape[0]
     waypoints = np.empty((n, 2))
     path = np.empty(n)
+    ahead = np.empty((steps, 2))
     for m in range(n):
         px, py = positions[m, 0], positions[m, 1]
-        at = 1
-        for k in range(steps, 0, -1):
-            ex = (trail[m, k, 1] + 0.5) * resolution + origin_x
-            ey = (trail[m, k, 0] + 0.5) * resolution + origin_y
-            if _segment_clear(clearance, origin_x, origin_y, fine_res, px, py, ex, ey):
-                at = k
-                break
+        for k in range(steps):
+            ahead[k, 0] = (trail[m, k + 1, 1] + 0.5) * resolution + origin_x
+            ahead[k, 1] = (trail[m, k + 1, 0] + 0.5) * resolution + origin_y
+        at = 1 + _farthest_clear(clearance, origin_x, origin_y, fine_res, px, py, ahead)
         ay, ax = trail[m, at, 0], trail[m, at, 1]
         wx = (ax + 0.5) * resolution + origin_x
         wy = (ay + 0.5) * resolution + origin_y
@@ -715,6 +728,7 @@ def path_waypoints(
     n = uavs.shape[0]
     waypoints = np.empty((n, 2))
     remaining = np.empty(n)
+    ahead = np.empty((steps, 2))
     for m in range(n):
         u = uavs[m]
         px, py = positions[m, 0], positions[m, 1]
@@ -727,15 +741,11 @@ def path_waypoints(
                 here, best = j, gap
         progress[u] = here
         remaining[m] = arc[u, last] - arc[u, here]
-        at = min(here + 1, last)
-        for k in range(steps, 0, -1):
-            j = min(here + k, last)
-            if _segment_clear(
-                clearance, origin_x, origin_y, fine_res, px, py, points[u, j, 0], points[u, j, 1]
-            ):
-                at = j
-                break
-        waypoints[m, 0], waypoints[m, 1] = points[u, at, 0], points[u, at, 1]
+        for k in range(steps):
+            j = min(here + k + 1, last)
+            ahead[k, 0], ahead[k, 1] = points[u, j, 0], points[u, j, 1]
+        at = _farthest_clear(clearance, origin_x, origin_y, fine_res, px, py, ahead)
+        waypoints[m, 0], waypoints[m, 1] = ahead[at, 0], ahead[at, 1]
     return waypoints, remaining
 
 
