@@ -1295,11 +1295,7 @@ def stencil_shortlist(
         _, key, size = _heap_pop(values, keys, size)
         if not alive[key]:
             continue
-        count = 0
-        for k in range(run_start[key], run_start[key] + run_length[key]):
-            if demand[runs[k]]:
-                count += 1
-        gain = float(count)
+        gain = float(_count_nonzero_run(demand, runs, run_start[key], run_length[key]))
         if size > 0 and values[0] < -gain:
             size = _heap_push(values, keys, size, -gain, key)  # fell behind: try again
             continue
@@ -1316,11 +1312,19 @@ def count_nonzero_runs(
     """``np.count_nonzero(values[run])`` (K,) for the run of each of ``keys``."""
     out = np.zeros(keys.shape[0], dtype=np.int64)
     for m in range(keys.shape[0]):
-        key = keys[m]
-        for k in range(run_start[key], run_start[key] + run_length[key]):
-            if values[runs[k]]:
-                out[m] += 1
+        out[m] = _count_nonzero_run(values, runs, run_start[keys[m]], run_length[keys[m]])
     return out
+
+
+@njit(cache=True)
+def _count_nonzero_run(values: np.ndarray, runs: np.ndarray, start: int, length: int) -> int:
+    """Cells of ``runs[start:start + length]`` where the flat ``values`` are nonzero (an int
+    count: a float sum would chain every add on the last)."""
+    count = 0
+    for k in range(start, start + length):
+        if values[runs[k]]:
+            count += 1
+    return count
 
 
 # ----- distance fields (gcs.belief.PathGraph) on the same heaps ---------------------------------
