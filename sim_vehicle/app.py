@@ -5,7 +5,9 @@ is ``fleet.dt / speedup`` of wall time; every timeout inside the vehicles counts
 time, as ArduPilot SITL's speed-up does. Other periodic tasks in the same loop (a simulated
 UWB console fed with the true positions) register with :meth:`Simulator.add_periodic`.
 
-A tick is *late* when it starts more than one tick period (wall time) after its deadline.
+A tick is *late* when it starts more than one tick period (wall time) after its deadline. A
+simulator that falls further behind than it can catch up slows its clock rather than run its
+vehicles' timers ahead of the messages waiting in its sockets (``RunStats.clock_slip_s``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from sim_vehicle.links import Link
 from sim_vehicle.protocol import SignatureGate, mavlink
 
 log = logging.getLogger(__name__)
-MAX_CATCH_UP_TICKS = 50
+MAX_CATCH_UP_S = 0.1  # wall s behind schedule that ticks catch up; beyond, the clock slows
+SLIP_REPORT_S = 0.5  # a slip of this much simulated time is logged
 
 
 @dataclass
@@ -39,6 +42,8 @@ class RunStats:
     ticks: int = 0
     late_ticks: int = 0
     max_lag_s: float = 0.0
+    clock_slip_s: float = 0.0  # simulated time the clock fell behind real time × speedup
+    slips: int = 0
     sim_s: float = 0.0
     wall_s: float = 0.0
     cpu_s: float = 0.0
@@ -135,10 +140,19 @@ class Simulator:
             await link.close()
 
     async def run(self, stop: asyncio.Event, sim_duration: float = math.inf) -> RunStats:
-        """Tick until ``stop`` is set or ``sim_duration`` simulated seconds have passed."""
+        """Tick until ``stop`` is set or ``sim_duration`` simulated seconds have passed.
+
+        One tick per pass, each after reading every link, so a message that arrived before a
+        tick acts in it. Behind its deadlines by up to ``MAX_CATCH_UP_S`` the loop catches up
+        tick by tick (yielding to the event loop between ticks); further behind (a stalled or
+        starved process) it does not burst ahead of its input, whose timers would then expire
+        on messages still waiting in its sockets: the simulated clock slows instead, and
+        ``clock_slip_s`` says by how much.
+        """
         loop = asyncio.get_running_loop()
         fleet = self.fleet
         period = fleet.dt / self.speedup
+        catch_up = max(MAX_CATCH_UP_S, 2 * period)
         t_start, cpu_start, sim_start = loop.time(), time.process_time(), fleet.time
         anchor, anchor_tick = t_start, fleet.ticks
         last_clock = -math.inf
@@ -146,32 +160,34 @@ class Simulator:
         end_time = sim_start + sim_duration
         while not stop.is_set() and fleet.time < end_time - 1e-9:
             deadline = anchor + (fleet.ticks + 1 - anchor_tick) * period
-            delay = deadline - loop.time()
-            await asyncio.sleep(max(delay, 0.0))
-            done = 0
-            while done < MAX_CATCH_UP_TICKS and fleet.time < end_time - 1e-9:
-                deadline = anchor + (fleet.ticks + 1 - anchor_tick) * period
-                now = loop.time()
-                if now < deadline:
-                    break
-                lag = now - deadline
-                stats.max_lag_s = max(stats.max_lag_s, lag)
-                if lag > period:
-                    stats.late_ticks += 1
-                if now - last_clock >= 1.0:
-                    self._set_signing_clocks()
-                    last_clock = now
-                fleet.step()
-                stats.ticks += 1
-                for task in self.periodic:
-                    if fleet.time + 1e-9 >= task.next_due:
-                        task.next_due += task.period
-                        task.callback(fleet.time)
-                self.dispatch()
-                done += 1
-            if loop.time() - (anchor + (fleet.ticks + 1 - anchor_tick) * period) > 1.0:
-                # More than a second behind: re-anchor instead of bursting to catch up.
-                anchor, anchor_tick = loop.time(), fleet.ticks
+            await asyncio.sleep(max(deadline - loop.time(), 0.0))
+            now = loop.time()
+            lag = now - deadline
+            stats.max_lag_s = max(stats.max_lag_s, lag)
+            if lag > period:
+                stats.late_ticks += 1
+            if lag > catch_up:
+                slip = lag * self.speedup
+                stats.clock_slip_s += slip
+                stats.slips += 1
+                if slip >= SLIP_REPORT_S:
+                    log.warning(
+                        "fell %.2f s behind real time: the simulated clock slowed (input kept)",
+                        lag,
+                    )
+                anchor, anchor_tick = now - period, fleet.ticks
+            if now - last_clock >= 1.0:
+                self._set_signing_clocks()
+                last_clock = now
+            for link in self.links:
+                link.poll()
+            fleet.step()
+            stats.ticks += 1
+            for task in self.periodic:
+                if fleet.time + 1e-9 >= task.next_due:
+                    task.next_due += task.period
+                    task.callback(fleet.time)
+            self.dispatch()
         stats.sim_s = fleet.time - sim_start
         stats.wall_s = loop.time() - t_start
         stats.cpu_s = time.process_time() - cpu_start
@@ -219,6 +235,7 @@ class Simulator:
         s = self.stats
         lines.append(
             f"ticks {s.ticks}, late {s.late_ticks} ({100 * s.late_share:.2f} %), "
+            f"clock slowed {s.clock_slip_s:.2f} s in {s.slips} slip(s), "
             f"sim {s.sim_s:.1f} s, wall {s.wall_s:.1f} s, cpu {s.cpu_s:.2f} s "
             f"({s.cpu_per_sim_s:.3f} cpu-s per sim-s), peak RSS {s.peak_rss_mb:.0f} MB"
         )

@@ -31,6 +31,7 @@ MAX_TCP_BACKLOG = 1 << 20  # bytes queued for a slow TCP peer before its data is
 # A ground station commanding 250 vehicles sends bursts of hundreds of datagrams between two
 # reads; the default receive buffer (about 200 kB of kernel accounting) overflows.
 UDP_BUFFER_BYTES = 4 << 20
+MAX_DRAIN = 10_000  # datagrams read in one poll: bounded, so a flood cannot hold the loop
 
 
 @dataclass
@@ -135,6 +136,10 @@ class Link:
     async def open(self) -> None:
         raise NotImplementedError
 
+    def poll(self) -> int:
+        """Read what is waiting now (UDP); stream links are read by their asyncio task."""
+        return 0
+
     async def close(self) -> None:
         pass
 
@@ -143,45 +148,62 @@ class Link:
         return 0
 
 
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: UdpLink) -> None:
-        self.link = link
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.link._datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP "port unreachable" while the ground station is not listening yet.
-        log.debug("udp %s: %s", self.link.url, exc)
-
-
 class UdpLink(Link):
-    """udpout: send to host:port. udpin/udp: bind host:port, answer every recent sender."""
+    """udpout: send to host:port. udpin/udp: bind host:port, answer every recent sender.
+
+    The socket is read by :meth:`poll`, which drains every datagram waiting in it: on the
+    event loop's read-ready callback and, from the simulator, before every physics tick. (An
+    asyncio datagram transport reads one datagram per loop iteration; a busy simulator then
+    reads a fraction of what a ground station sends and its vehicles see setpoints late.)
+    """
 
     def __init__(self, url: LinkUrl, faults: Faults, gate: SignatureGate | None) -> None:
         super().__init__(url, faults, gate)
-        self.transport: asyncio.DatagramTransport | None = None
+        self.sock: socket.socket | None = None
         self.peers: dict[tuple[str, int], tuple[float, Decoder]] = {}
+        self.dropped_tx = 0  # datagrams the kernel would not take (send buffer full)
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
+        self._loop = asyncio.get_running_loop()
         target = (self.url.host, self.url.port)
-        if self.url.listens:
-            self.transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), local_addr=target
-            )
-        else:
-            self.transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), remote_addr=target
-            )
-            self.peers[target] = (float("inf"), Decoder())
-        sock = self.transport.get_extra_info("socket")
-        for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-            with contextlib.suppress(OSError):  # capped by net.core.[rw]mem_max
-                sock.setsockopt(socket.SOL_SOCKET, option, UDP_BUFFER_BYTES)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+                with contextlib.suppress(OSError):  # capped by net.core.[rw]mem_max
+                    sock.setsockopt(socket.SOL_SOCKET, option, UDP_BUFFER_BYTES)
+            if self.url.listens:
+                sock.bind(target)
+            else:
+                sock.connect(target)
+                self.peers[target] = (float("inf"), Decoder())
+        except OSError:
+            sock.close()
+            raise
+        self.sock = sock
+        self._loop.add_reader(sock.fileno(), self.poll)
 
-    def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        now = asyncio.get_running_loop().time()
+    def poll(self) -> int:
+        """Read every datagram waiting (at most MAX_DRAIN); returns how many were read."""
+        sock = self.sock
+        if sock is None:
+            return 0
+        now = self._loop.time()
+        count = 0
+        while count < MAX_DRAIN:
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # ICMP "port unreachable": the ground station is not up yet
+                log.debug("udp %s: %s", self.url, exc)
+                break
+            count += 1
+            self._datagram(data, addr, now)
+        return count
+
+    def _datagram(self, data: bytes, addr: tuple[str, int], now: float) -> None:
         entry = self.peers.get(addr)
         if entry is None:
             if not self.url.listens:
@@ -191,21 +213,36 @@ class UdpLink(Link):
         self._received(entry[1], data)
 
     def _write(self, data: bytes) -> None:
-        if self.transport is None or self.transport.is_closing():
+        sock = self.sock
+        if sock is None:
             return
         if not self.url.listens:
-            self.transport.sendto(data)
+            self._send(sock, data, None)
             return
-        now = asyncio.get_running_loop().time()
+        now = self._loop.time()
         for addr, (seen, _) in list(self.peers.items()):
             if now - seen > PEER_TIMEOUT_S:
                 del self.peers[addr]
             else:
-                self.transport.sendto(data, addr)
+                self._send(sock, data, addr)
+
+    def _send(self, sock: socket.socket, data: bytes, addr: tuple[str, int] | None) -> None:
+        try:
+            if addr is None:
+                sock.send(data)
+            else:
+                sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.dropped_tx += 1  # as a radio drops what it cannot send, never block
+        except OSError as exc:  # ICMP "port unreachable" while the peer is not listening
+            log.debug("udp %s: %s", self.url, exc)
 
     async def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
+        if self.sock is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self.sock.fileno())
+            self.sock.close()
+            self.sock = None
 
     @property
     def peer_count(self) -> int:

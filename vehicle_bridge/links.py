@@ -29,6 +29,8 @@ Emit = Callable[..., None]
 _READ_SIZE = 1 << 16
 _MAX_TCP_BACKLOG = 1 << 20  # bytes queued for a slow TCP peer before frames are dropped
 _UDP_BUFFER_BYTES = 4 << 20
+_MAX_DRAIN = 10_000  # datagrams read per wake-up: bounded, so a flood cannot hold the loop
+_MAX_DATAGRAM = 1400  # bytes: corked frames joined up to this, well under any MTU
 _FAULT_REPORT_INTERVAL = 1.0
 
 
@@ -50,6 +52,7 @@ class Link:
         self._handle = handle
         self._emit = emit
         self._last_fault: tuple[str, float] = ("", -1e9)
+        self._corked: dict[Any, list[bytes]] | None = None
 
     @property
     def url(self) -> str:
@@ -71,9 +74,26 @@ class Link:
 
     def send(self, msg, address: Any = None) -> None:
         frame = self.codec.encode(msg)
-        self._write(frame, address)
+        if self._corked is None:
+            self._write(frame, address)
+        else:
+            self._corked.setdefault(address, []).append(frame)
         if self.tlog is not None:
             self.tlog.write(frame, time.time())
+
+    def cork(self) -> None:
+        """Hold what :meth:`send` sends until :meth:`uncork` (e.g. a fleet's setpoint tick)."""
+        if self._corked is None:
+            self._corked = {}
+
+    def uncork(self) -> None:
+        """Write what was held, each peer's frames joined into as few writes as fit a
+        datagram: one tick of setpoints for a shared link's vehicles costs a few syscalls
+        (on both ends) instead of one per vehicle."""
+        corked, self._corked = self._corked, None
+        for address, frames in (corked or {}).items():
+            for chunk in _chunks(frames):
+                self._write(chunk, address)
 
     def broadcast(self, msg) -> None:
         peers = self.peers()
@@ -116,35 +136,94 @@ class Link:
             self._emit("link_fault", None, url=self.url, problem=problem)
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: _UdpLink) -> None:
-        self.link = link
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.link._datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self.link._fault(f"UDP error: {exc}")
+def _chunks(frames: list[bytes]) -> list[bytes]:
+    """``frames`` joined into runs of at most _MAX_DATAGRAM bytes (a longer frame alone)."""
+    chunks, current, size = [], [], 0
+    for frame in frames:
+        if current and size + len(frame) > _MAX_DATAGRAM:
+            chunks.append(b"".join(current))
+            current, size = [], 0
+        current.append(frame)
+        size += len(frame)
+    if current:
+        chunks.append(b"".join(current))
+    return chunks
 
 
 class _UdpLink(Link):
-    _transport: asyncio.DatagramTransport | None = None
+    """A non-blocking UDP socket read by the event loop, every waiting datagram per wake-up.
 
-    def _size_buffers(self) -> None:
-        """Room for a fleet's bursts (a setpoint tick, telemetry of hundreds of vehicles):
-        the default ~200 kB holds a few hundred datagrams; the kernel caps it at [rw]mem_max."""
-        sock = self._transport.get_extra_info("socket")
-        for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, option, _UDP_BUFFER_BYTES)
+    (An asyncio datagram transport reads one datagram per loop iteration: a loop busy with a
+    fleet falls behind the telemetry of hundreds of vehicles.)
+    """
+
+    _sock: socket.socket | None = None
+    _loop: asyncio.AbstractEventLoop | None = None
+
+    def _open_socket(self, *, listen: bool) -> None:
+        try:
+            family, _, _, _, address = socket.getaddrinfo(
+                *self.spec.address, type=socket.SOCK_DGRAM
+            )[0]
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+        except OSError as exc:
+            raise LinkOpenError(self.url, exc.strerror or str(exc)) from exc
+        try:
+            sock.setblocking(False)
+            # Room for a fleet's bursts (a setpoint tick, telemetry of hundreds of vehicles):
+            # the default ~200 kB holds a few hundred datagrams; the kernel caps it at [rw]mem_max.
+            for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, option, _UDP_BUFFER_BYTES)
+            if listen:
+                sock.bind(address)
+            else:
+                sock.connect(address)
+        except OSError as exc:
+            sock.close()
+            raise LinkOpenError(self.url, exc.strerror or str(exc)) from exc
+        self._sock = sock
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(sock.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        sock = self._sock
+        for _ in range(_MAX_DRAIN):
+            try:
+                data, addr = sock.recvfrom(_READ_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # ICMP errors: "port unreachable" while the peer is away
+                self._fault(f"UDP error: {exc}")
+                return
+            self._datagram(data, addr)
+            if self._sock is None:  # closed by a handler
+                return
 
     def _datagram(self, data: bytes, addr: Any) -> None:
         self._received(data, addr)
 
+    def _sendto(self, frame: bytes, address: Any) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            if address is None:
+                sock.send(frame)
+            else:
+                sock.sendto(frame, address)
+        except (BlockingIOError, InterruptedError):
+            self.dropped += 1
+            self._fault("UDP send buffer full; frames dropped")
+        except OSError as exc:
+            self._fault(f"UDP error: {exc}")
+
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
         await super().close()
 
 
@@ -156,14 +235,7 @@ class UdpInLink(_UdpLink):
         self._peers: dict[Any, None] = {}
 
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        try:
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), local_addr=self.spec.address
-            )
-        except OSError as exc:
-            raise LinkOpenError(self.url, exc.strerror or str(exc)) from exc
-        self._size_buffers()
+        self._open_socket(listen=True)
 
     def peers(self) -> list[Any]:
         return list(self._peers)
@@ -174,34 +246,23 @@ class UdpInLink(_UdpLink):
             self._peers[addr] = None
 
     def _write(self, frame: bytes, address: Any) -> None:
-        transport = self._transport
-        if transport is None:
-            return
         targets = (address,) if address is not None else tuple(self._peers)
         for target in targets:
-            transport.sendto(frame, target)
+            self._sendto(frame, target)
 
     @property
     def local_address(self) -> tuple[str, int] | None:
-        return None if self._transport is None else self._transport.get_extra_info("sockname")
+        return None if self._sock is None else self._sock.getsockname()[:2]
 
 
 class UdpOutLink(_UdpLink):
     """``udpout:HOST:PORT``: send to a fixed address from an ephemeral port."""
 
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        try:
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), remote_addr=self.spec.address
-            )
-        except OSError as exc:
-            raise LinkOpenError(self.url, exc.strerror or str(exc)) from exc
-        self._size_buffers()
+        self._open_socket(listen=False)
 
     def _write(self, frame: bytes, address: Any) -> None:
-        if self._transport is not None:
-            self._transport.sendto(frame)
+        self._sendto(frame, None)
 
 
 class _StreamWriterMixin:

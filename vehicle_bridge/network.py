@@ -240,4 +240,10 @@ class Network:
                 delay = period
             await asyncio.sleep(max(0.0, delay))
             if len(self.streamer):
-                self.streamer.tick(self.time_boot_ms())
+                for link in self.links:
+                    link.cork()
+                try:
+                    self.streamer.tick(self.time_boot_ms())
+                finally:
+                    for link in self.links:
+                        link.uncork()
