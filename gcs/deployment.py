@@ -247,6 +247,7 @@ class DeploymentEngine:
         self.landing_order: list[int] = []
         self.events: list[Event] = []
         self.exploration_done = False
+        self.exploration_starved = False  # no UAV left flying before the floor was explored
         self.plan_complete = False
         self.cover_time: float | None = None
         self._traversable = np.zeros(self.belief.shape, dtype=bool)
@@ -591,12 +592,21 @@ class DeploymentEngine:
             self._plan(t, positions, self._reachable_cache)
             return
         flying = np.nonzero(_FLYING[self.code])[0]
+        if not self.exploration_done and flying.size == 0:
+            # Nobody left to explore with: the floor is unexplored, whatever the map shows.
+            if not self.exploration_starved:
+                self.exploration_starved = True
+                lost = int(np.count_nonzero(self.code == CODE[Phase.LOST]))
+                self.log(t, "exploration_starved", lost=lost)
+            return
+        self.exploration_starved = False
         reachable = self._reachable(positions[flying])
         targets = reachable & (
             (b.coverage < self.params.coverage.C0) | b.frontier(self._traversable)
         )
         was_done = self.exploration_done
-        self.exploration_done = not targets.any()
+        # An empty map is no explored floor: the sensors have seen nothing yet.
+        self.exploration_done = not targets.any() and bool(b.known_free.any())
         if self.exploration_done and not was_done:
             self.log(t, "exploration_complete")
         self._allocate_exploration(t, positions, targets)
@@ -692,7 +702,14 @@ class DeploymentEngine:
             )
         outstanding = any(s.status is not SiteStatus.REGISTERED for s in self.planner.sites)
         idle = self._planning is None and not self._needs_plan
-        if self.plan_complete and idle and not outstanding and self.cover_time is None:
+        if (
+            self.plan_complete
+            and idle
+            and not outstanding
+            and self.cover_time is None
+            and self.exploration_done
+            and self.planner.sites
+        ):
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
 

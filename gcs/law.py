@@ -124,6 +124,24 @@ def braking_distance(v: float, a: float, p: float) -> float:
     return v / p if v < a / p else (v * v / a + a / (p * p)) / 2.0
 
 
+def held_braking_curve(r: np.ndarray, a: float, p: float, hold_s: float) -> np.ndarray:
+    """The largest speed v that can still stop within ``r`` when it is held ``hold_s`` first.
+
+    A command may be flown unchanged for ``hold_s`` (the worst staleness of a setpoint)
+    before braking starts, so v·hold_s + D⁻¹(v) ≤ r::
+
+        v = r·p / (1 + p·hold_s)                               where v < a/p
+        v = sqrt(a²·hold_s² + 2·a·r − a²/p²) − a·hold_s        otherwise
+
+    With ``hold_s`` = 0 this is D(r, a, p) (eq. 17); it is continuous at v = a/p.
+    """
+    r = np.asarray(r, dtype=float)
+    h = hold_s
+    linear = r * p / (1.0 + p * h)
+    sqrt_part = np.sqrt(np.maximum(a * a * h * h + 2.0 * a * r - a * a / (p * p), 0.0)) - a * h
+    return np.where(r <= 0, 0.0, np.where(linear < a / p, linear, sqrt_part))
+
+
 # ----- coverage --------------------------------------------------------------------------------
 
 
@@ -384,6 +402,7 @@ def braking_filter(
     params: BrakingParams,
     v_max: float,
     candidates: np.ndarray | None = None,
+    hold_s: float = 0.0,
 ) -> np.ndarray:
     """Cap every closing speed at what the braking curve allows (a safety filter).
 
@@ -393,12 +412,12 @@ def braking_filter(
     Detected obstacle points are static neighbours with clearance r_obs. This is eq. 19's
     rule on the commanded velocity instead of the measured one, radial only and at full gain:
     with a ≤ the vehicle's acceleration it keeps UAVs from touching however the other terms
-    add up.
+    add up. With ``hold_s`` > 0 the caps are :func:`held_braking_curve`'s: safe for a command
+    flown unchanged that long before the next one can brake it.
     """
     v = desired.copy()
-    reach = params.uav_separation_m + braking_distance(
-        2 * v_max, params.accel_m_s2, params.gain_per_s
-    )
+    a, p = params.accel_m_s2, params.gain_per_s
+    reach = params.uav_separation_m + braking_distance(2 * v_max, a, p) + 2 * v_max * hold_s
     pairs = neighbour_pairs(positions, reach, candidates)
     # Contiguous whatever the pair count: one compiled signature of the kernel below, so no
     # compile mid-flight when a single pair comes along.
@@ -406,14 +425,14 @@ def braking_filter(
     n = positions[j] - positions[i]
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
-    cap = braking_curve(r - params.uav_separation_m, params.accel_m_s2, params.gain_per_s)
+    cap = held_braking_curve(r - params.uav_separation_m, a, p, hold_s)
     both = steered[i] & steered[j]
     share_i = np.where(both, 0.5, np.where(steered[i], 1.0, 0.0))
     share_j = np.where(both, 0.5, np.where(steered[j], 1.0, 0.0))
     toward = obstacle_points - positions[:, None, :]
     d = np.hypot(toward[..., 0], toward[..., 1])
     unit = toward / np.maximum(d, 1e-9)[..., None]
-    wall_cap = braking_curve(d - params.obstacle_clearance_m, params.accel_m_s2, params.gain_per_s)
+    wall_cap = held_braking_curve(d - params.obstacle_clearance_m, a, p, hold_s)
     walls = obstacle_valid & steered[:, None]
     # Crowds and walls couple the constraints: relax them all together until none is broken.
     kernels.relax_closing_speeds(

@@ -72,6 +72,7 @@ from vehicle_bridge import (
 from . import rundir
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
 from .fleet import FleetFile, VehicleEntry
+from .safety import SetpointSafety
 from .scenario import Mission
 from .tags import TagPositioning, UwbFeed
 
@@ -110,6 +111,10 @@ class SlotState(Enum):
     FAILED = "failed"  # a command failed; landed or landing
 
 
+# Not steered by the law, maybe in the air: steered UAVs keep clear of them.
+AIRBORNE_STATES = {SlotState.LAUNCHING, SlotState.LANDING, SlotState.LOST, SlotState.FAILED}
+
+
 @dataclass
 class Slot:
     """One fleet-file vehicle as the mission sees it."""
@@ -125,6 +130,7 @@ class Slot:
     reengage_task: asyncio.Task | None = None
     landing_task: asyncio.Task | None = None
     last_scan_time: float = -math.inf
+    safety_scan_time: float = -math.inf  # the safety filter's last scan
     position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # scenario x, y, z
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
@@ -181,6 +187,7 @@ class TickOutput:
     stations: list[tuple[int, tuple[float, float]]]  # (uav, position) in landing order
     belief_cover: float
     step_s: float
+    exploration_starved: bool = False
 
 
 class EngineWorker:
@@ -215,6 +222,7 @@ class EngineWorker:
             stations,
             e.belief_cover_fraction(),
             time.perf_counter() - start,
+            e.exploration_starved,
         )
 
 
@@ -364,6 +372,7 @@ class Supervisor:
         self.start_positions = np.zeros((0, 2))
         self.net: Network | None = None
         self.engine: EngineProcess | None = None
+        self.safety: SetpointSafety | None = None
         self.positioning = TagPositioning(
             [v.uwb_node for v in fleet.vehicles],
             tag_height_m=fleet.uwb.tag_height_m,
@@ -400,7 +409,6 @@ class Supervisor:
         self.cover_reported = False
         self.idle_since: float | None = None
         self._shaped_at = -math.inf
-        self.exploration_starved = False
         self.settled_at: float | None = None
 
     # ----- logging ---------------------------------------------------------------------------
@@ -499,7 +507,7 @@ class Supervisor:
             summary = await self._shutdown(exit_code, reason)
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
-        return RunResult(exit_code, reason, summary)
+        return RunResult(summary["exit_code"], summary["exit_reason"], summary)
 
     async def _until_stopped(self, coro):
         """Await ``coro`` unless a stop (signal) comes first; then raise _StoppedError."""
@@ -720,6 +728,8 @@ class Supervisor:
         self.engine = await loop.run_in_executor(None, EngineProcess, self.mission, start)
         for uav in self.engine.first_three:
             ready[uav].first_three = True
+        self.safety = SetpointSafety(self.mission, len(ready), self.fleet.setpoint_stale_s)
+        self.safety.warm_up()
         self.log_event(
             "gcs", "engine_created", None, uavs=len(ready),
             sysids=[s.sysid for s in ready],
@@ -863,28 +873,50 @@ class Supervisor:
             await asyncio.sleep(period)
 
     def _shape_setpoints(self) -> None:
+        """Every steered vehicle's setpoint: the law's horizontal velocity (zero once stale),
+        through the I/O-side safety filter on the positions and scans of this moment, plus
+        altitude hold."""
         self._shaped_at = time.monotonic()
         out = self.output
         fresh = out is not None and time.monotonic() - self.output_wall <= self.clock.wall(
             self.fleet.setpoint_stale_s
         )
-        climb = self.mission.vehicle.climb_rate_m_s
-        descend = self.mission.vehicle.descent_rate_m_s
+        steered: list[Slot] = []
+        desired: list[tuple[float, float]] = []
+        others: list[Slot] = []
         for slot in self.uavs:
-            if slot.state is not SlotState.FLYING:
-                continue
-            v = slot.vehicle
-            if not v.streaming:
-                continue
-            vx = vy = 0.0
-            if fresh and slot.uav is not None:
-                phase = out.phase[slot.uav]
-                cmd = out.velocity[slot.uav]
-                if phase in STEERED:
+            if slot.state is SlotState.FLYING and slot.vehicle.streaming:
+                cmd = (0.0, 0.0)
+                if fresh and slot.uav is not None and out.phase[slot.uav] in STEERED:
+                    cmd = out.velocity[slot.uav]
                     if not np.isfinite(cmd).all():
                         self._fault_nonfinite(slot, cmd)
                         continue
-                    vx, vy = float(cmd[0]), float(cmd[1])
+                steered.append(slot)
+                desired.append((float(cmd[0]), float(cmd[1])))
+            elif slot.state in AIRBORNE_STATES and (slot.vehicle.telemetry.altitude or 0) > 0.2:
+                others.append(slot)  # not steered but in the air: the others keep clear of it
+        if not steered:
+            return
+        slots = steered + others
+        for slot in slots:
+            slot.update_position(self.clock.speedup)
+        self._observe_scans(steered)
+        positions = np.array([s.position[:2] for s in slots])
+        velocity = np.zeros((len(slots), 2))
+        velocity[: len(steered)] = desired
+        velocity[len(steered) :] = np.array([s.velocity[:2] for s in others]).reshape(-1, 2)
+        is_steered = np.arange(len(slots)) < len(steered)
+        known = np.isfinite(positions).all(axis=1) & np.isfinite(velocity).all(axis=1)
+        safe = np.zeros_like(velocity)  # no position: hover
+        safe[known] = self.safety.filter(
+            np.array([s.uav for s in slots])[known], positions[known], velocity[known],
+            is_steered[known],
+        )  # fmt: skip
+        climb = self.mission.vehicle.climb_rate_m_s
+        descend = self.mission.vehicle.descent_rate_m_s
+        for slot, (vx, vy) in zip(steered, safe.tolist(), strict=False):
+            v = slot.vehicle
             z = v.telemetry.altitude
             vz = 0.0 if z is None else ALTITUDE_GAIN * (self.altitude - z)
             vz = min(max(vz, -descend), climb)
@@ -892,6 +924,21 @@ class Supervisor:
                 v.set_velocity_ned(vy, vx, -vz)
             except SetpointError as exc:
                 self._fault_nonfinite(slot, (vx, vy, vz), str(exc))
+
+    def _observe_scans(self, slots: list[Slot]) -> None:
+        """Scans newer than the safety filter's last, at the vehicles' positions now."""
+        uavs, positions, ranges = [], [], []
+        sensor = self.mission.sensor
+        for slot in slots:
+            scan = slot.vehicle.telemetry.obstacle_distances
+            if scan is not None and scan.receive_time > slot.safety_scan_time:
+                slot.safety_scan_time = scan.receive_time
+                if np.isfinite(slot.position[:2]).all():
+                    uavs.append(slot.uav)
+                    positions.append(slot.position[:2])
+                    ranges.append(resample_scan(scan, sensor.sectors, sensor.max_range_m))
+        if uavs:
+            self.safety.observe(np.array(uavs), np.array(positions), np.array(ranges))
 
     def _fault_nonfinite(self, slot: Slot, cmd, error: str = "") -> None:
         """Never send it: hover, tell the law the vehicle is gone, land it."""
@@ -998,10 +1045,6 @@ class Supervisor:
         self.output = out
         self.output_wall = time.monotonic()
         for event in out.events:
-            if event.kind == "exploration_complete" and not any(p in STEERED for p in out.phase):
-                # Nobody was left flying: the floor was not explored, the explorers were lost.
-                self.exploration_starved = True
-                self.log_event("gcs", "exploration_starved", None)
             sysid = self.uavs[event.uav].sysid if event.uav is not None else None
             self.log_event(
                 "engine", event.kind, sysid, engine_t=round(event.t, 3), uav=event.uav,
@@ -1045,10 +1088,7 @@ class Supervisor:
         if out.settled and self.settled_at is None:
             self.settled_at = t
         reason = None
-        if out.settled and self.exploration_starved:
-            lost = int(sum(p is Phase.LOST for p in out.phase))
-            reason = f"too many vehicles lost: {lost} lost before the floor was explored"
-        elif out.settled and all(self._done_flying(s) for s in self.uavs):
+        if out.settled and all(self._done_flying(s) for s in self.uavs):
             self.log_event("gcs", "deployed", None, engine_t=round(t, 3))
             if self.exit_when_deployed:
                 self.outcome = (0, "deployed: cover objective met and every vehicle landed")
@@ -1065,7 +1105,11 @@ class Supervisor:
             self.idle_since = t
         elif t - self.idle_since > IDLE_GRACE_S:  # the engine has had its refreshes: it's over
             lost = int(sum(p is Phase.LOST for p in out.phase))
-            reason = f"no vehicle left to deploy ({lost} lost) before the cover objective"
+            reason = (
+                f"too many vehicles lost: {lost} lost before the floor was explored"
+                if out.exploration_starved
+                else f"no vehicle left to deploy ({lost} lost) before the cover objective"
+            )
         if reason is not None:
             self.log_event("gcs", "objective_failed", None, reason=reason)
             self.say(f"gcs run: {reason}; landing the fleet")
@@ -1203,6 +1247,16 @@ class Supervisor:
             self.log_event("gcs", "land_all", None, results={str(k): v for k, v in results.items()})
             await self._disarm_grounded()
         summary = self._summary(exit_code, reason, results)
+        if exit_code == 0 and summary["collisions"]:
+            # A deployment that touched a wall or another UAV is no success, cover or not.
+            exit_code = 1
+            reason = (
+                f"{summary['collisions']} collision(s) ({summary['wall_collisions_reported']} "
+                f"wall contact(s), {summary['uav_contacts']} UAV contact(s)) in: {reason}"
+            )
+            summary |= {"exit_code": exit_code, "exit_reason": reason}
+            self.outcome = (exit_code, reason)
+            self.log_event("gcs", "collisions", None, count=summary["collisions"])
         self.run_dir.write_json("summary.json", summary)
         if self.output is not None:
             self.run_dir.write_json("base_stations.json", self._stations_doc(self.output))

@@ -28,16 +28,30 @@ import yaml
 from tests.util import REPO_ROOT, free_port, module_command, subprocess_env
 
 SPEEDUP = 3.0  # simulated seconds per wall second in these tests
+PERIODIC_EVENTS = {"loop_health"}  # written while the GCS lives, whether it gets on or not
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.1) -> Any:
+def wait_for(
+    predicate: Callable[[], Any],
+    timeout: float,
+    what: str,
+    poll: float = 0.1,
+    progress: Callable[[], Any] | None = None,
+) -> Any:
+    """Poll ``predicate`` until it is true. With ``progress``, ``timeout`` counts from the last
+    change of ``progress()``: a slow host that is still getting on with the work is waited
+    for, one that has stalled fails after ``timeout``."""
     deadline = time.monotonic() + timeout
+    seen = progress() if progress is not None else None
     while True:
         value = predicate()
         if value:
             return value
+        if progress is not None and (now := progress()) != seen:
+            seen, deadline = now, time.monotonic() + timeout
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+            stalled = " with no progress" if progress is not None else ""
+            raise AssertionError(f"timed out after {timeout:g} s{stalled} waiting for {what}")
         time.sleep(poll)
 
 
@@ -113,6 +127,8 @@ class Gcs:
 
     def __init__(self, fleet: Path, out: Path, *args: str, terminal: bool = False) -> None:
         self.out = out
+        self._events: list[dict[str, Any]] = []
+        self._events_offset = 0
         self.log_path = out.parent / f"{out.name}.log"
         self._log = self.log_path.open("w")
         view = "live" if terminal else "lines"
@@ -149,35 +165,47 @@ class Gcs:
         return self.log_path.read_text()
 
     def wait(self, timeout: float) -> int:
+        """Wait for the exit; ``timeout`` counts from the run's last progress (an event)."""
         try:
-            code = self.proc.wait(timeout)
-            if hasattr(self, "_copier"):
-                self._copier.join(10)
-        except subprocess.TimeoutExpired:
+            wait_for(lambda: self.proc.poll() is not None, timeout, "gcs run to finish",
+                     poll=0.2, progress=self.progress)  # fmt: skip
+        except AssertionError as exc:
             self.proc.send_signal(signal.SIGINT)
             self.proc.wait(60)
-            raise AssertionError(
-                f"gcs run did not finish in {timeout:g} s:\n{self.output()}"
-            ) from None
+            raise AssertionError(f"{exc}:\n{self.output()}") from None
+        code = self.proc.wait()
+        if hasattr(self, "_copier"):
+            self._copier.join(10)
         self._log.close()
         return code
 
     def events(self) -> list[dict[str, Any]]:
+        """Every event written so far (read on from where the last call stopped)."""
         path = self.out / "events.jsonl"
         if not path.exists():
-            return []
-        out = []
-        for line in path.read_text().splitlines():
-            with contextlib.suppress(json.JSONDecodeError):  # a line being written
-                out.append(json.loads(line))
-        return out
+            return list(self._events)
+        with path.open("rb") as fh:
+            fh.seek(self._events_offset)
+            data = fh.read()
+        end = data.rfind(b"\n") + 1  # a line being written waits for the next call
+        for line in data[:end].splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                self._events.append(json.loads(line))
+        self._events_offset += end
+        return list(self._events)
+
+    def progress(self) -> int:
+        """How far the run has got: its events, less the periodic health reports."""
+        return sum(e.get("event") not in PERIODIC_EVENTS for e in self.events())
 
     def wait_event(self, predicate: Callable[[dict], bool], timeout: float, what: str) -> dict:
+        """The first event matching ``predicate``; ``timeout`` counts from the last progress."""
+
         def found():
             assert self.proc.poll() is None, f"gcs run exited early:\n{self.output()}"
             return next((e for e in self.events() if predicate(e)), None)
 
-        return wait_for(found, timeout, what, poll=0.2)
+        return wait_for(found, timeout, what, poll=0.2, progress=self.progress)
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())

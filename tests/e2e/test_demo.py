@@ -8,6 +8,8 @@ import signal
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from tests.e2e.helpers import wait_for
 from tests.util import REPO_ROOT, module_command, subprocess_env
 
@@ -109,3 +111,39 @@ def test_demo_killed_takes_its_children_along(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
         proc.communicate()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_readme_demo_deploys_the_paper_floor(tmp_path: Path) -> None:
+    """The README's first command as a user runs it: `gcs demo` with its defaults (paper,
+    78 PX4 vehicles, one UDP link, the UWB console, real time) must deploy, cleanly."""
+    out = tmp_path / "demo"
+    proc = subprocess.Popen(
+        module_command("gcs", "demo", "--view", "lines", "--out", out),
+        cwd=REPO_ROOT, env=subprocess_env(), stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        output, _ = proc.communicate(timeout=1700)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=120)
+    assert proc.returncode == 0, output[-5000:]
+    summary = json.loads((out / "run" / "summary.json").read_text())
+    assert summary["uavs"] == 78
+    assert summary["los3_fraction"] == 1.0, summary
+    assert summary["localizable"] is True
+    assert summary["collisions"] == 0 and summary["uav_contacts"] == 0, summary
+    assert summary["boundary_exits"] == 0
+    assert summary["commands_failed"] == 0, summary
+    assert summary["late_ticks_fraction"] <= 0.01, summary
+    assert all(v["armed"] is False for v in summary["vehicles"])
+    stats = json.loads((out / "sim_stats.json").read_text())
+    assert all(not v["armed"] and v["position"][2] <= 0.02 for v in stats["vehicles"])
+    assert all(v["collisions"] == 0 for v in stats["vehicles"])
+    sim = stats["stats"]
+    assert sim["late_share"] <= 0.01, sim  # the simulator kept real time
+    assert "cover objective met" in output and "Traceback" not in output
+    assert processes_mentioning(str(out)) == []

@@ -37,14 +37,20 @@ def consecutive_ports(count: int) -> int:
     raise AssertionError("no run of free UDP ports")
 
 
-def relayed_fleet(tmp_path: Path, seed: int) -> tuple[Sim, UdpRelay, int, int, Path]:
-    """8 vehicles on their own links; one (not of the first three) through a relay process."""
-    base = consecutive_ports(8)
-    sim = Sim(tmp_path / "sim", "--url-template", f"udpout:127.0.0.1:{{{base}+i}}", "--seed", seed)
+def relayed_fleet(
+    tmp_path: Path, seed: int, count: int = 8
+) -> tuple[Sim, UdpRelay, int, int, Path]:
+    """``count`` vehicles on their own links; one (not of the first three) through a relay
+    process."""
+    base = consecutive_ports(count)
+    sim = Sim(
+        tmp_path / "sim", "--url-template", f"udpout:127.0.0.1:{{{base}+i}}", "--seed", seed,
+        count=count,
+    )  # fmt: skip
     _, mission = load_scenario("small")
     origins = np.array([v["origin"] for v in sim.fleet["vehicles"]])
     first_three = set(DeploymentEngine(mission, origins).first_three)
-    victim = max(set(range(8)) - first_three)
+    victim = max(set(range(count)) - first_three)
     gcs_port = free_port()
     relay = UdpRelay(base + victim, gcs_port)
     vehicles = [dict(v) for v in sim.fleet["vehicles"]]
@@ -91,6 +97,40 @@ def test_silent_vehicle_is_lost_and_the_law_goes_on(tmp_path: Path) -> None:
     (victim_row,) = [v for v in summary["vehicles"] if v["sysid"] == victim_sysid]
     assert victim_row["state"] == "lost"
     assert summary["base_stations"] >= 4  # the law went on with the others
+    assert_all_landed(stats, sim.output())
+
+
+def test_every_explorer_lost_fails_without_claiming_cover(tmp_path: Path) -> None:
+    """Four vehicles: the first three are stations where they stand, the fourth is the only
+    explorer, and its link dies once the deployment has started. The floor was never
+    explored: the run must fail (exit 1) and never claim the cover objective."""
+    sim, relay, victim_port, victim_sysid, fleet = relayed_fleet(tmp_path, seed=3, count=4)
+    gcs = Gcs(fleet, tmp_path / "run", "--exit-when-deployed", "--time-limit", "150")
+    listener = None
+    try:
+        gcs.wait_event(lambda e: e["event"] == "deployment_start", 120, "the deployment")
+        relay.kill()
+        code = gcs.wait(300)
+        listener = Listener(victim_port)
+        wait_for(lambda: listener.all_down({victim_sysid}), 120, "the victim's failsafe landing")
+        stats = sim.stop()
+    finally:
+        relay.kill()
+        gcs.kill()
+        sim.kill()
+        if listener is not None:
+            listener.close()
+    out = gcs.output()
+    assert "Traceback" not in out, out
+    assert code == 1, out
+    assert "cover objective met" not in out, out
+    events = gcs.events()
+    assert not [e for e in events if e["event"] in ("cover_complete", "deployed")], events
+    assert any(e["event"] == "exploration_starved" for e in events)
+    summary = gcs.summary()
+    assert summary["exit_code"] == 1
+    assert "lost before the floor was explored" in summary["exit_reason"], summary["exit_reason"]
+    assert summary["completion_time_s"] is None and summary["gcs_cover_time_s"] is None
     assert_all_landed(stats, sim.output())
 
 
@@ -153,7 +193,9 @@ def test_stopped_mid_mission_lands_everything(
     gcs = Gcs(sim.fleet_path, tmp_path / "run", terminal=terminal)
     try:
         gcs.wait_event(lambda e: e["event"] == "deployment_start", 120, "the deployment")
-        wait_for(lambda: len(flying_events(gcs)) >= 3, 60, "three vehicles flying")
+        wait_for(
+            lambda: len(flying_events(gcs)) >= 3, 60, "three vehicles flying", progress=gcs.progress
+        )
         gcs.proc.send_signal(sig)
         code = gcs.wait(120)
         stats = sim.stop()
@@ -181,7 +223,9 @@ def test_gcs_killed_vehicles_failsafes_land_them(flavor: str, tmp_path: Path) ->
     listener = None
     try:
         gcs.wait_event(lambda e: e["event"] == "deployment_start", 120, "the deployment")
-        wait_for(lambda: len(flying_events(gcs)) >= 3, 60, "three vehicles flying")
+        wait_for(
+            lambda: len(flying_events(gcs)) >= 3, 60, "three vehicles flying", progress=gcs.progress
+        )
         gcs.proc.send_signal(signal.SIGKILL)
         gcs.proc.wait(30)
         # The GCS's port is free again: an independent pymavlink peer watches the vehicles.

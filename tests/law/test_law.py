@@ -153,6 +153,53 @@ def test_braking_distance_inverts_the_curve(v, a, p):
     )
 
 
+@given(
+    r=st.floats(-5, 50, allow_nan=False),
+    a=st.floats(0.1, 10),
+    p=st.floats(0.1, 10),
+    hold=st.floats(0.0, 2.0),
+)
+def test_held_braking_curve_holds_then_brakes_within_r(r, a, p, hold):
+    v = float(law.held_braking_curve(r, a, p, hold))
+    if r <= 0:
+        assert v == 0.0
+        return
+    # Flown for `hold`, then braked along D: it stops exactly within r.
+    assert v * hold + law.braking_distance(v, a, p) == pytest.approx(r, rel=1e-9, abs=1e-9)
+    assert v <= float(law.braking_curve(r, a, p)) + 1e-12
+    if hold == 0.0:
+        assert v == float(law.braking_curve(r, a, p))  # the unheld curve, to the bit
+
+
+def test_setpoint_safety_slows_closing_uavs_and_a_uav_heading_for_a_wall():
+    from gcs.safety import SetpointSafety
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")
+    hold = 0.25
+    safety = SetpointSafety(mission, 3, hold)
+    b = mission.law.braking
+    # UAV 2 scanned a wall 2 m east of it (every other sector saw nothing).
+    sectors = mission.sensor.sectors
+    ranges = np.full((1, sectors), mission.sensor.max_range_m)
+    ranges[0, sectors // 4] = 2.0  # bearing 90°: east
+    safety.observe(np.array([2]), np.array([[10.0, 10.0]]), ranges)
+    positions = np.array([[0.0, 0.0], [2.0, 0.0], [10.0, 10.0]])
+    desired = np.array([[2.5, 0.0], [-2.5, 0.0], [2.5, 0.0]])  # 0 and 1 head at each other
+    v = safety.filter(np.arange(3), positions, desired, np.ones(3, bool))
+    closing = v[0, 0] - v[1, 0]
+    cap = float(law.held_braking_curve(2.0 - b.uav_separation_m, b.accel_m_s2, b.gain_per_s, hold))
+    assert closing == pytest.approx(cap, abs=1e-6)
+    assert v[0, 0] == pytest.approx(-v[1, 0])  # both steered: the cut is shared
+    wall = float(
+        law.held_braking_curve(2.0 - b.obstacle_clearance_m, b.accel_m_s2, b.gain_per_s, hold)
+    )
+    assert v[2, 0] == pytest.approx(wall, abs=1e-6)
+    # A UAV not steered (landing) is not slowed: the steered one takes the whole cut.
+    v = safety.filter(np.arange(2), positions[:2], desired[:2], np.array([True, False]))
+    assert v[1, 0] == -2.5 and v[0, 0] - v[1, 0] == pytest.approx(cap, abs=1e-6)
+
+
 def test_braking_curve_is_continuous_at_the_crossover():
     a, p = 2.0, 3.0
     r_cross = a / p**2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -130,3 +131,48 @@ def test_no_gcs_failsafe_before_a_gcs_heartbeat_was_seen(start_sim, open_gcs) ->
     hb = gcs.wait_heartbeat(1)
     assert hb.custom_mode == AP_GUIDED and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     sim.stop()
+
+
+@pytest.mark.timeout(120)
+def test_a_starved_simulator_invents_no_offboard_failsafe(start_sim, open_gcs) -> None:
+    """SIGSTOP the simulator for 1.5 s while the ground station streams setpoints on time:
+    once it runs again it reads them before its timers move on, slows its clock instead of
+    bursting ahead, and no vehicle declares offboard loss (COM_OF_LOSS_T = 1 s)."""
+    count = 3
+    port = free_port()
+    gcs = open_gcs(f"udpin:127.0.0.1:{port}")
+    sim = start_sim(
+        "--count", count, "--flavor", "px4", "--scenario", "small",
+        "--url", f"udpout:127.0.0.1:{port}",
+    )  # fmt: skip
+    for sysid in range(1, count + 1):
+        gcs.wait_heartbeat(sysid)
+    gcs.start_heartbeats(1.0)
+
+    def setpoints() -> None:
+        for sysid in range(1, count + 1):
+            gcs.velocity(sysid, 0.0, 0.0, 0.0, VELOCITY_MASK_MAVSDK)
+
+    for sysid in range(1, count + 1):
+        assert gcs.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        assert gcs.command(sysid, M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    for sysid in range(1, count + 1):
+        gcs.wait_heartbeat(sysid, custom_mode=PX4_HOLD, armed=True)
+    gcs.stream_setpoints(setpoints, 0.3, 10)
+    for sysid in range(1, count + 1):
+        assert gcs.set_mode(sysid, 6) == M.MAV_RESULT_ACCEPTED
+    gcs.stream_setpoints(setpoints, 1.0, 10)
+
+    sim.proc.send_signal(signal.SIGSTOP)
+    try:
+        gcs.stream_setpoints(setpoints, 1.5, 10)  # sent on time, waiting in its socket
+    finally:
+        sim.proc.send_signal(signal.SIGCONT)
+    seen = gcs.stream_setpoints(setpoints, 3.0, 10)
+
+    modes = {(m.get_srcSystem(), m.custom_mode) for m in seen if m.get_type() == "HEARTBEAT"}
+    assert modes == {(sysid, PX4_OFFBOARD) for sysid in range(1, count + 1)}
+    assert not [t for _, t in gcs.statustexts if "Failsafe" in t], gcs.statustexts
+    stats = sim.stop()["stats"]
+    assert stats["clock_slip_s"] >= 1.2, stats  # the clock slowed by about the stop
+    assert stats["slips"] >= 1

@@ -1,0 +1,75 @@
+"""The last safety filter before a setpoint leaves the ground station.
+
+The deployment engine runs in its own process and may answer late (a map refresh, a plan
+step, a loaded host). Whatever it answered, the setpoints that go out at every setpoint tick
+pass through :class:`SetpointSafety` first, on the I/O side, with the positions and obstacle
+scans of that moment: the braking filter of the law (``gcs.law.braking_filter``) caps every
+closing speed, between UAVs and towards every detected obstacle point, at what can still be
+braked away. A command may be flown unchanged until the next one arrives, so the caps are
+those of a command held ``hold_s`` (``gcs.law.held_braking_curve``): the worst staleness of
+a setpoint the ground station allows.
+
+No I/O and no clock here: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import law
+from .scenario import Mission
+
+OBSTACLE_GROUPS = 8  # nearest obstacle point per 45° arc of each scan, as the law's
+
+
+class SetpointSafety:
+    """Obstacle points of the latest scan of each UAV, and the filter over them."""
+
+    def __init__(self, mission: Mission, uavs: int, hold_s: float) -> None:
+        self.braking = mission.law.braking
+        self.v_max = mission.vehicle.v_max_m_s
+        self.max_range_m = mission.sensor.max_range_m
+        self.hold_s = hold_s
+        self.points = np.zeros((uavs, OBSTACLE_GROUPS, 2))
+        self.valid = np.zeros((uavs, OBSTACLE_GROUPS), dtype=bool)
+
+    def observe(self, uavs: np.ndarray, positions: np.ndarray, ranges: np.ndarray) -> None:
+        """Fresh scans (M, sectors) in m, from ``uavs`` at ``positions`` (M, 2)."""
+        if len(uavs) == 0:
+            return
+        points, valid = law.nearest_obstacle_points(
+            positions, ranges, self.max_range_m, OBSTACLE_GROUPS
+        )
+        self.points[uavs] = points
+        self.valid[uavs] = valid
+
+    def filter(
+        self, uavs: np.ndarray, positions: np.ndarray, desired: np.ndarray, steered: np.ndarray
+    ) -> np.ndarray:
+        """Safe horizontal velocities (M, 2) for UAVs ``uavs`` at ``positions`` (M, 2).
+
+        ``desired`` (M, 2) is the command of the ``steered`` UAVs and the measured velocity of
+        the others (airborne, not steered: landing, lost); only steered UAVs are slowed, and
+        only they keep clear of walls.
+        """
+        uavs = np.asarray(uavs, dtype=np.intp)
+        return law.braking_filter(
+            np.ascontiguousarray(positions, dtype=float),
+            np.ascontiguousarray(desired, dtype=float),
+            np.asarray(steered, dtype=bool),
+            self.points[uavs],
+            self.valid[uavs],
+            self.braking,
+            self.v_max,
+            hold_s=self.hold_s,
+        )
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels now, not at the first setpoint tick."""
+        positions = np.array([[0.0, 0.0], [1.0, 0.0]])
+        uavs = np.zeros(2, dtype=np.intp)
+        self.filter(uavs, positions, np.array([[1.0, 0.0], [0.0, 0.0]]), np.ones(2, bool))
+        sectors = 8
+        law.nearest_obstacle_points(
+            positions[:1], np.full((1, sectors), self.max_range_m), self.max_range_m
+        )
