@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
-from sim_vehicle.protocol import mavlink
+from sim_vehicle.protocol import FieldLayout, mavlink
 from sim_vehicle.vehicle import Vehicle
 from sim_vehicle.world import ScenarioError, World
 
@@ -43,6 +43,11 @@ ORIGIN_LON_DEG = 8.545594
 HOME_AMSL_M = 488.0
 CONTROL_HZ = 10.0
 PROTOCOL_VERSION_ID = 300  # not in pymavlink's constants
+# The streams sent for every vehicle many times a second, packed without message objects.
+LOCAL_POSITION_NED = FieldLayout.of(M.MAVLink_local_position_ned_message)
+ATTITUDE = FieldLayout.of(M.MAVLink_attitude_message)
+GLOBAL_POSITION_INT = FieldLayout.of(M.MAVLink_global_position_int_message)
+OBSTACLE_DISTANCE = FieldLayout.of(M.MAVLink_obstacle_distance_message)
 
 
 class Fleet:
@@ -368,7 +373,7 @@ class Fleet:
         for k, i in enumerate(idx):
             n, e, d = pos[k].tolist()
             vn, ve, vd = vel[k].tolist()
-            self.vehicles[i].send(M.MAVLink_local_position_ned_message(t, n, e, d, vn, ve, vd))
+            self.vehicles[i].send_fields(LOCAL_POSITION_NED, [t, n, e, d, vn, ve, vd])
 
     def _send_attitude(self, idx: np.ndarray) -> None:
         a = self.acc[idx]
@@ -381,10 +386,9 @@ class Fleet:
         yaw_wrapped = (yaw + math.pi) % (2 * math.pi) - math.pi
         t = self._boot_ms()
         for k, i in enumerate(idx):
-            self.vehicles[i].send(
-                M.MAVLink_attitude_message(
-                    t, float(roll[k]), float(pitch[k]), float(yaw_wrapped[k]), 0.0, 0.0, 0.0
-                )
+            self.vehicles[i].send_fields(
+                ATTITUDE,
+                [t, float(roll[k]), float(pitch[k]), float(yaw_wrapped[k]), 0.0, 0.0, 0.0],
             )
 
     def _send_global_position(self, idx: np.ndarray) -> None:
@@ -399,8 +403,9 @@ class Fleet:
         for k, i in enumerate(idx):
             z = float(p[k, 2])
             vn, ve, vd = (round(c * 100) for c in vel[k].tolist())
-            self.vehicles[i].send(
-                M.MAVLink_global_position_int_message(
+            self.vehicles[i].send_fields(
+                GLOBAL_POSITION_INT,
+                [
                     t,
                     int(lat[k] * 1e7),
                     int(lon[k] * 1e7),
@@ -410,7 +415,7 @@ class Fleet:
                     ve,
                     vd,
                     int(hdg[k]),
-                )
+                ],
             )
 
     def _send_gps_raw(self, idx: np.ndarray) -> None:
@@ -454,20 +459,15 @@ class Fleet:
         distances[:, : sensor.sectors] = cm
         inc = sensor.increment_deg
         t = int(self.time * 1e6)
+        rows = distances.tolist()
         for k, i in enumerate(idx):
-            self.vehicles[i].send(
-                M.MAVLink_obstacle_distance_message(
-                    t,
-                    M.MAV_DISTANCE_SENSOR_LASER,
-                    distances[k].tolist(),
-                    round(inc),
-                    min_cm,
-                    max_cm,
-                    float(inc),
-                    0.0,
-                    M.MAV_FRAME_LOCAL_NED,
-                )
-            )
+            self.vehicles[i].send_fields(
+                OBSTACLE_DISTANCE,
+                [
+                    t, M.MAV_DISTANCE_SENSOR_LASER, rows[k], round(inc), min_cm, max_cm,
+                    float(inc), 0.0, M.MAV_FRAME_LOCAL_NED,
+                ],
+            )  # fmt: skip
 
     def _send_ekf_status(self, idx: np.ndarray) -> None:
         for i in idx:

@@ -16,10 +16,12 @@ from __future__ import annotations
 import hashlib
 import hmac
 import logging
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from pymavlink.generator.mavcrc import x25crc
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +29,8 @@ MAVLINK2_MAGIC = 0xFD
 SIGNED_FLAG = 0x01
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC
 _NEW_STREAM_WINDOW = 60 * 100_000  # one minute in 10 µs units
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, timestamp (its low 6 bytes are sent)
 
 
 def signing_timestamp(unix_time_s: float) -> int:
@@ -80,6 +84,63 @@ class Encoder:
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
         return data
+
+    def pack_fields(self, layout: FieldLayout, args: list[object]) -> bytes:
+        """The frame ``pack`` gives ``msg_class(*args)`` of ``layout``'s type, byte for byte,
+        without building the message object (telemetry streams of a whole fleet: a fraction
+        of pymavlink's cost per message)."""
+        mav = self.mav
+        payload = layout.unpacker.pack(*layout.wire(args)).rstrip(b"\0")  # MAVLink 2 trims
+        if not payload:
+            payload = b"\0"
+        signing = mav.signing
+        flags = mavlink.MAVLINK_IFLAG_SIGNED if signing.sign_outgoing else 0
+        msgid = layout.msgid
+        frame = _HEADER_V2.pack(
+            MAVLINK2_MAGIC, len(payload), flags, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+            msgid & 0xFFFF, msgid >> 16,
+        ) + payload  # fmt: skip
+        crc = x25crc(frame[1:])
+        crc.accumulate(layout.crc_extra_byte)
+        frame += crc.crc.to_bytes(2, "little")
+        if signing.sign_outgoing:
+            frame += _SIGNATURE_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        mav.seq = (mav.seq + 1) % 256
+        self.sent += 1
+        return frame
+
+
+@dataclass(frozen=True)
+class FieldLayout:
+    """How pymavlink packs one message type, for :meth:`Encoder.pack_fields`: its struct, and
+    where each constructor argument goes in the wire order (MAVLink sorts fields by size)."""
+
+    msgid: int
+    unpacker: struct.Struct
+    crc_extra_byte: bytes
+    wire_order: tuple[int, ...]  # constructor argument index of each wire field
+    arrays: frozenset[int]  # wire positions of array fields (flattened in place)
+
+    @classmethod
+    def of(cls, msg_class: type[mavlink.MAVLink_message]) -> FieldLayout:
+        names = msg_class.fieldnames
+        order = tuple(names.index(f) for f in msg_class.ordered_fieldnames)
+        arrays = frozenset(k for k, n in enumerate(msg_class.array_lengths) if n)
+        return cls(msg_class.id, msg_class.unpacker, bytes([msg_class.crc_extra]), order, arrays)
+
+    def wire(self, args: list[object]) -> list[object]:
+        """Constructor-order field values (as the message class takes them) in wire order."""
+        if not self.arrays:
+            return [args[k] for k in self.wire_order]
+        out: list[object] = []
+        for pos, k in enumerate(self.wire_order):
+            if pos in self.arrays:
+                out.extend(args[k])  # type: ignore[arg-type]
+            else:
+                out.append(args[k])
+        return out
 
 
 class Decoder:

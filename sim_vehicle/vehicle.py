@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from sim_vehicle.params import ParamDef, ParamTable
-from sim_vehicle.protocol import Encoder, mavlink
+from sim_vehicle.protocol import Encoder, FieldLayout, mavlink
 
 if TYPE_CHECKING:
     from sim_vehicle.fleet import Fleet
@@ -255,6 +255,10 @@ class Vehicle:
     # ----- outgoing -------------------------------------------------------------------------
     def send(self, msg: mavlink.MAVLink_message) -> None:
         self.fleet.outbox.append((self.index, self.encoder.pack(msg)))
+
+    def send_fields(self, layout: FieldLayout, args: list[object]) -> None:
+        """Send the message of ``layout``'s type with constructor arguments ``args``."""
+        self.fleet.outbox.append((self.index, self.encoder.pack_fields(layout, args)))
 
     def text(self, severity: int, text: str) -> None:
         """STATUSTEXT, at most once a second for the same text."""
