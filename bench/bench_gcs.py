@@ -1,21 +1,20 @@
 """`gcs run` flying N simulated vehicles at 10 Hz setpoints: CPU per vehicle, late law ticks.
 
-For N = 78 (the paper) and N = 250, one sim_vehicle process (real time, one UDP link per vehicle
-on 127.0.0.1, its UWB console on TCP with tags at 10 Hz and vehicle nodes at 0.2 Hz) and `gcs run`
-(its own process) run the paper floor with N UAVs. Once the deployment loop has started and
-the fleet is airborne, CPU time (user + system) is read from /proc over a fixed wall-clock
-window for the GCS process (links, setpoints, supervisor, UWB) and its engine process (the
-deployment law); then the GCS is stopped with SIGINT (it lands the fleet) and its summary
-gives the late-tick share and the engine step times.
+For N = 78 (the paper) and N = 250, one sim_vehicle process (real time, one UDP link per
+vehicle on 127.0.0.1, its UWB console on TCP at the demo's rates: tags at 20 Hz, vehicle nodes
+at 2 Hz) and `gcs run` (its own process) run the paper floor with N UAVs. Once the deployment
+loop has started and the fleet is airborne, CPU time (user + system) is read from /proc over a
+fixed wall-clock window for the GCS process (links, setpoints, supervisor, UWB) and its engine
+process (the deployment law); then the GCS is stopped with SIGINT (it lands the fleet) and its
+summary gives the late-tick share and the engine step times.
 
 Figures per N: GCS CPU milliseconds per second per vehicle (both processes), the cores of
 each process and of the simulator, the late_ticks_fraction, engine step and tick latency
 percentiles of the run, failed commands, and how many vehicles were disarmed when the
 simulator stopped (SIGINT lands them all), and the simulator's late physics ticks and worst
-lag. The machine has 2 cores shared with other work: a simulator stalled for about a second
-catches up without reading its links, so its vehicles see a gap in their setpoints and fail
-safe (PX4 COM_OF_LOSS_T 1 s); the GCS then re-engages or lands them (commands_failed counts
-the commands that got no answer meanwhile).
+lag, and how far its clock slowed. The machine has 2 cores shared with other work: a simulator
+that falls behind reads its links before every tick and slows its clock rather than run its
+vehicles' failsafe timers ahead of the setpoints waiting in its sockets.
 """
 
 from __future__ import annotations
@@ -129,7 +128,7 @@ def run_one(count: int) -> dict[str, object]:
         sim = subprocess.Popen(
             [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--scenario",
              str(scenario), "--url-template", f"udpout:127.0.0.1:{{{base}+i}}", "--uwb", "tcp:0",
-             "--uwb-rate", "10", "--uwb-base-rate", "0.2", "--write-fleet", str(fleet),
+             "--uwb-rate", "20", "--uwb-base-rate", "2", "--write-fleet", str(fleet),
              "--stats-json", str(sim_stats)],
             cwd=REPO, env=_env(), stdout=sim_log, stderr=subprocess.STDOUT,
         )  # fmt: skip
@@ -186,6 +185,7 @@ def run_one(count: int) -> dict[str, object]:
             f"n{count}_landed_after_sigint": landed,
             f"n{count}_sim_late_tick_share": round(stats["stats"]["late_share"], 4),
             f"n{count}_sim_max_lag_s": round(stats["stats"]["max_lag_s"], 3),
+            f"n{count}_sim_clock_slowed_s": round(stats["stats"]["clock_slip_s"], 3),
             f"n{count}_commands_failed": summary["commands_failed"],
         }
 
