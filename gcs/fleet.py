@@ -136,7 +136,9 @@ class FleetFile(_Strict):
 
     scenario: str = Field(description="Bundled scenario name or a scenario file path")
     vehicles: list[VehicleEntry] = Field(min_length=1)
-    uwb: UwbEntry
+    uwb: UwbEntry | None = Field(
+        None, description="The UWB console; without it the fleet deploys, positioning is off"
+    )
     signing: SigningEntry | None = None
     setpoint_rate_hz: float = Field(10.0, ge=4.0, le=50.0, description="Law and setpoint rate")
     takeoff_altitude_m: float | None = Field(None, gt=0, description="Default: the scenario's")

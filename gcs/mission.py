@@ -71,7 +71,7 @@ from vehicle_bridge import (
 
 from . import rundir
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
-from .fleet import FleetFile, VehicleEntry
+from .fleet import FleetFile, UwbEntry, VehicleEntry
 from .safety import SetpointSafety
 from .scenario import Mission
 from .tags import TagPositioning, UwbFeed
@@ -373,11 +373,12 @@ class Supervisor:
         self.net: Network | None = None
         self.engine: EngineProcess | None = None
         self.safety: SetpointSafety | None = None
+        uwb = fleet.uwb or UwbEntry(url="none", protocol="nlink")  # heights and σ: defaults
         self.positioning = TagPositioning(
             [v.uwb_node for v in fleet.vehicles],
-            tag_height_m=fleet.uwb.tag_height_m,
-            anchor_height_m=fleet.uwb.anchor_height_m,
-            sigma_m=fleet.uwb.range_sigma_m,
+            tag_height_m=uwb.tag_height_m,
+            anchor_height_m=uwb.anchor_height_m,
+            sigma_m=uwb.range_sigma_m,
         )
         self.uwb: UwbFeed | None = None
         self.output: TickOutput | None = None
@@ -544,7 +545,7 @@ class Supervisor:
             "setpoint_rate_hz": self.fleet.setpoint_rate_hz,
             "takeoff_altitude_m": self.altitude,
             "vehicles": [v.model_dump() for v in self.fleet.vehicles],
-            "uwb": self.fleet.uwb.model_dump(),
+            "uwb": self.fleet.uwb.model_dump() if self.fleet.uwb is not None else None,
             "started": time.time(),
         }
 
@@ -617,6 +618,13 @@ class Supervisor:
 
     async def _open_uwb(self) -> None:
         uwb = self.fleet.uwb
+        if uwb is None:
+            self.say(
+                "gcs run: no uwb entry in the fleet file: firefighter positioning is off; "
+                "stations are registered from the vehicles' reported positions"
+            )
+            self.log_event("gcs", "uwb_off", None)
+            return
 
         def on_frame(frame) -> None:
             t = self.clock.now()

@@ -148,3 +148,31 @@ def test_allow_partial_goes_on_without_the_missing(tmp_path: Path) -> None:
     (row,) = [v for v in summary["vehicles"] if v["sysid"] == 9]
     assert row["state"] == "absent"
     assert_all_landed(stats, sim.output())
+
+
+def test_deploys_without_uwb_and_says_positioning_is_off(tmp_path: Path) -> None:
+    """A fleet file with no `uwb` entry (any SITL, a first hardware bring-up) deploys:
+    stations come from the vehicles' reported positions, and the run says plainly that
+    firefighter positioning is off."""
+    import yaml
+
+    sim = Sim(tmp_path / "sim", "--seed", 3)
+    doc = {k: v for k, v in sim.fleet.items() if k != "uwb"}
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(yaml.safe_dump(doc, sort_keys=False))
+    gcs = Gcs(fleet, tmp_path / "run", "--exit-when-deployed")
+    try:
+        code = gcs.wait(300)
+        stats = sim.stop()
+    finally:
+        gcs.kill()
+        sim.kill()
+    out = gcs.output()
+    assert "Traceback" not in out, out
+    assert "firefighter positioning is off" in out
+    assert code == 0, out
+    summary = gcs.summary()
+    assert summary["los3_fraction"] == 1.0 and summary["localizable"], summary
+    assert summary["uwb"] is None and summary["positioning"]["frames"] == 0
+    assert any(e["event"] == "uwb_off" for e in gcs.events())
+    assert_all_landed(stats, sim.output())
