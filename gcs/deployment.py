@@ -261,6 +261,7 @@ class DeploymentEngine:
         self._plan_step_count = self._plan_ticks = 0  # of the plan under way
         self._reachable_cache = np.zeros(self.belief.shape, dtype=bool)
         self._progress: dict[int, tuple[float, float]] = {}  # UAV → (best distance, since)
+        self._returning_since: dict[int, float] = {}  # spare → when it was sent home
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -544,8 +545,15 @@ class DeploymentEngine:
             phase = self.phase[uav]
             if phase is Phase.RETURN:
                 # Spares hover at home until the cover is met: a site given up needs a UAV.
-                if at_goal and still and self.cover_time is not None:
+                if self.cover_time is None:
+                    continue
+                if at_goal and still:
                     self._land(t, uav, commands)
+                elif t - max(self.cover_time, self._returning_since.get(uav, t)) > (
+                    st.site_timeout_s
+                ):
+                    # Its slot is out of reach (blocked, or it is stuck): it lands where it is.
+                    self._land(t, uav, commands, in_place=True)
                 continue
             site = self.site_of[uav]
             if phase is Phase.TRANSIT and at_goal:
@@ -861,6 +869,7 @@ class DeploymentEngine:
             self.goal[uav] = slots[k]
             self.fields.set(uav, to_slot)
             self._enter(uav, Phase.RETURN)
+            self._returning_since[uav] = t
             self.log(t, "spare_return", uav, slot=_floats(slots[k]))
 
     def _home_slots(self) -> np.ndarray:

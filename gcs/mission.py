@@ -1104,8 +1104,12 @@ class Supervisor:
             else:
                 self.say("gcs run: deployed; positioning tags until Ctrl-C")
             return True
-        if out.cover_time is None and t > self.time_limit_s:
-            reason = f"time limit {self.time_limit_s:g} s reached before the cover objective"
+        if t > self.time_limit_s:  # whatever else holds, the time limit ends the run
+            reason = (
+                f"time limit {self.time_limit_s:g} s reached before the cover objective"
+                if out.cover_time is None
+                else f"time limit {self.time_limit_s:g} s reached before every vehicle landed"
+            )
         active = [p for p in out.phase if p not in (Phase.STATION, Phase.PARKED, Phase.LOST)]
         if active or self._pending_landed or out.cover_time is not None:
             self.idle_since = None
@@ -1123,10 +1127,10 @@ class Supervisor:
             self.say(f"gcs run: {reason}; landing the fleet")
             self.outcome = (1, reason)
             for slot in self.uavs:
-                if slot.state in (SlotState.FLYING, SlotState.LOST):
+                if slot.state in (SlotState.FLYING, SlotState.LOST, SlotState.LAUNCHING):
                     self._start_landing(slot, "objective failed")
-            if self.exit_when_deployed:
-                self.stop.set()
+            if self.exit_when_deployed or t > self.time_limit_s:
+                self.stop.set()  # shutdown lands whatever is still in the air
             return True
         return False
 

@@ -289,3 +289,26 @@ def test_non_finite_command_is_never_sent(tmp_path: Path, monkeypatch) -> None:
     assert any(e["event"] == "landed" and e["sysid"] == victim for e in events)
     assert all(v["setpoints_rejected"] == 0 for v in stats["vehicles"])  # none reached them
     assert_all_landed(stats, sim.output())
+
+
+def test_time_limit_ends_the_run_with_everything_landed(tmp_path: Path) -> None:
+    """--time-limit without --exit-when-deployed: the run still ends at the limit, lands
+    every vehicle it flew and says why."""
+    sim = Sim(tmp_path / "sim", "--seed", 9)
+    gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "15")
+    try:
+        code = gcs.wait(300)
+        stats = sim.stop()
+    finally:
+        gcs.kill()
+        sim.kill()
+    out = gcs.output()
+    assert "Traceback" not in out, out
+    assert code == 1, out
+    summary = gcs.summary()
+    assert summary["exit_reason"].startswith("time limit 15 s reached"), summary["exit_reason"]
+    assert 15.0 <= summary["simulated_time_s"] < 60.0
+    assert any(e["event"] == "objective_failed" for e in gcs.events())
+    assert_all_landed(stats, sim.output())
+    flown = [v for v in stats["vehicles"] if v["distance_m"] > 1.0]
+    assert len(flown) >= 3  # it did fly before the limit
