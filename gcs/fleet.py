@@ -119,7 +119,9 @@ class Timeouts(_Strict):
 
     connect_s: float = Field(30.0, gt=0, description="Wait for every vehicle's heartbeat")
     heartbeat_lost_s: float = Field(3.0, gt=0, description="Silence that marks a vehicle lost")
-    preflight_s: float = Field(30.0, gt=0, description="Wait for the preflight checks to pass")
+    preflight_s: float = Field(
+        120.0, gt=0, description="Wait for the preflight checks (SITL's EKF takes ~40 s)"
+    )
     launch_s: float = Field(60.0, gt=0, description="Arm, take off and hand over control")
     landing_s: float = Field(40.0, gt=0, description="NAV_LAND to confirmed disarmed")
     shutdown_s: float = Field(40.0, gt=0, description="Land everything on exit")

@@ -87,6 +87,7 @@ LAND_ATTEMPTS = 3  # NAV_LAND transactions (each already retried by the bridge)
 ENGINE_NICENESS = 10  # the engine process yields the CPU to the links (and, here, to sims)
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
+PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
 STEERED = set(FLYING)
@@ -282,6 +283,19 @@ class EngineProcess:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _preflight_progress(failing: dict[int, list[str]], waited: float, left: float) -> str:
+    """One line: which vehicles still wait, grouped by what they wait for."""
+    waiting: dict[str, list[int]] = {}
+    for sysid, problems in sorted(failing.items()):
+        for problem in problems:
+            waiting.setdefault(problem, []).append(sysid)
+    parts = [f"{problem} (sysid {', '.join(map(str, ids))})" for problem, ids in waiting.items()]
+    return (
+        f"gcs run: preflight {waited:.0f} s, {len(failing)} vehicle(s) waiting "
+        f"({left:.0f} s left): " + "; ".join(parts)
+    )
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:
@@ -701,12 +715,18 @@ class Supervisor:
                 self.log_event("gcs", "rates_not_set", slot.sysid, error=str(exc))
 
         await asyncio.gather(*(ask(s) for s in present))
-        deadline = time.monotonic() + self.clock.wall(self.fleet.timeouts.preflight_s)
+        start = time.monotonic()
+        deadline = start + self.clock.wall(self.fleet.timeouts.preflight_s)
+        next_report = start + PREFLIGHT_REPORT_S
         while True:
             problems = {s.sysid: self._preflight_problems(s) for s in present}
             failing = {k: p for k, p in problems.items() if p}
-            if not failing or time.monotonic() >= deadline or self.stop.is_set():
+            now = time.monotonic()
+            if not failing or now >= deadline or self.stop.is_set():
                 break
+            if now >= next_report:  # e.g. SITL's EKF warming up for ~40 s: say what for
+                next_report = now + PREFLIGHT_REPORT_S
+                self.say(_preflight_progress(failing, now - start, deadline - now))
             await asyncio.sleep(0.1)
         for slot in present:
             self.log_event(

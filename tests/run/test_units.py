@@ -172,3 +172,17 @@ def test_tag_out_of_reach_is_dropped_and_found_again() -> None:
     assert np.median(late_errors) < 0.2 and np.percentile(late_errors, 90) < 0.5
     recovered = late_errors[-100:]  # the last 5 s
     assert max(recovered) < 0.5
+
+
+def test_preflight_progress_says_who_waits_for_what() -> None:
+    from gcs.mission import _preflight_progress
+
+    line = _preflight_progress(
+        {2: ["no LOCAL_POSITION_NED yet"], 1: ["no LOCAL_POSITION_NED yet", "already armed"]},
+        10.2,
+        109.8,
+    )
+    assert line == (
+        "gcs run: preflight 10 s, 2 vehicle(s) waiting (110 s left): "
+        "no LOCAL_POSITION_NED yet (sysid 1, 2); already armed (sysid 1)"
+    )
