@@ -1,0 +1,285 @@
+"""``gcs sitl``: start N real autopilots in software-in-the-loop and write their fleet file.
+
+The autopilots are built outside this repository (README, "Real autopilots"); this command
+only starts them, each in its own scratch directory under ``--dir`` (its EEPROM, logs and
+``sitl.log``), with a home position matching the scenario's start box, waits until every one
+serves MAVLink, writes the fleet file ``gcs run`` reads, and keeps them running until Ctrl-C
+or SIGTERM, when it stops them all.
+
+ArduCopter (``--ardupilot PATH_TO_arducopter``), instance i::
+
+    arducopter -w --model quad -I i --sysid i+1 --home LAT,LON,ALT,0 --defaults copter.parm
+               [--speedup K]
+
+serves MAVLink on TCP 5760 + 10·i (SERIAL0: the ground station; SERIAL1 at 5762 + 10·i is
+free for a companion computer). ``copter.parm`` is found beside the build
+(``Tools/autotest/default_params/copter.parm`` of its source tree) unless ``--defaults``
+names it.
+
+Homes: the start-box points ``sim_vehicle`` would start its vehicles at (the same seeded
+lattice), mapped to latitude and longitude around a fixed geodetic origin of the scenario
+frame (flat earth, the origin ``sim_vehicle`` uses). Each vehicle's LOCAL_POSITION_NED then
+starts at its home, so the fleet file's ``origin`` is that point in the scenario frame.
+
+SITL listens on every interface (it has no option to bind only loopback): run it, and the
+ground station, inside a network namespace of their own where that matters
+(``unshare -n sh -c 'ip link set lo up; ...'``, as the tests do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sim_vehicle.world import World, load_world
+
+ORIGIN_LAT_DEG = 47.397742  # the scenario frame's geodetic origin, as sim_vehicle's
+ORIGIN_LON_DEG = 8.545594
+ORIGIN_AMSL_M = 488.0
+EARTH_RADIUS_M = 6_371_000.0
+ARDUPILOT_BASE_PORT = 5760
+ARDUPILOT_PORT_STEP = 10
+READY_TIMEOUT_S = 60.0
+
+
+def geodetic(xy: np.ndarray) -> np.ndarray:
+    """(k, 2) latitude, longitude (deg) of scenario-frame points (x east, y north), flat earth."""
+    lat = ORIGIN_LAT_DEG + np.degrees(xy[:, 1] / EARTH_RADIUS_M)
+    lon = ORIGIN_LON_DEG + np.degrees(
+        xy[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
+    )
+    return np.stack([lat, lon], axis=1)
+
+
+def start_points(world: World, count: int, seed: int) -> np.ndarray:
+    """The start-box points sim_vehicle starts ``count`` vehicles at for ``seed``."""
+    rng = np.random.default_rng(seed)
+    tight = 2 * world.spec.vehicle.body_radius_m + 0.2
+    return world.start_positions(count, rng, spacing=max(1.0, tight))
+
+
+@dataclass
+class Instance:
+    index: int
+    sysid: int
+    url: str  # what gcs run opens
+    port: int
+    folder: Path
+    process: subprocess.Popen | None = None
+
+
+class SitlError(Exception):
+    """SITL cannot be started as asked (a missing binary or defaults file, a port in use)."""
+
+
+class ArduPilotSitl:
+    """N ArduCopter SITL instances for one scenario."""
+
+    flavor = "ardupilot"
+
+    def __init__(
+        self,
+        binary: Path,
+        world: World,
+        count: int,
+        folder: Path,
+        *,
+        seed: int = 0,
+        speedup: float = 1.0,
+        defaults: Path | None = None,
+    ) -> None:
+        if not binary.is_file():
+            raise SitlError(f"--ardupilot {binary}: no such file (build it: README)")
+        if not 1 <= count <= 250:
+            raise SitlError(f"--count {count}: must be 1..250")
+        if not speedup > 0:
+            raise SitlError(f"--speedup {speedup}: must be > 0")
+        self.binary = binary.resolve()
+        self.defaults = (defaults or self._defaults_beside(self.binary)).resolve()
+        if not self.defaults.is_file():
+            raise SitlError(f"defaults file {self.defaults} not found (give --defaults)")
+        self.world = world
+        self.speedup = speedup
+        self.origins = start_points(world, count, seed)
+        self.homes = geodetic(self.origins)
+        self.instances = [
+            Instance(
+                i,
+                i + 1,
+                f"tcp:127.0.0.1:{ARDUPILOT_BASE_PORT + ARDUPILOT_PORT_STEP * i}",
+                ARDUPILOT_BASE_PORT + ARDUPILOT_PORT_STEP * i,
+                folder / f"instance-{i}",
+            )
+            for i in range(count)
+        ]
+
+    @staticmethod
+    def _defaults_beside(binary: Path) -> Path:
+        """``Tools/autotest/default_params/copter.parm`` of the tree ``build/sitl/bin`` is in."""
+        return binary.parents[3] / "Tools/autotest/default_params/copter.parm"
+
+    def command(self, instance: Instance) -> list[str]:
+        lat, lon = self.homes[instance.index]
+        home = f"{lat:.8f},{lon:.8f},{ORIGIN_AMSL_M:g},0"
+        cmd = [
+            str(self.binary), "-w", "--model", "quad", "-I", str(instance.index),
+            "--sysid", str(instance.sysid), "--home", home, "--defaults", str(self.defaults),
+        ]  # fmt: skip
+        if self.speedup != 1.0:
+            cmd += ["--speedup", f"{self.speedup:g}"]
+        return cmd
+
+    def start(self) -> None:
+        for instance in self.instances:
+            if _port_taken(instance.port):
+                self.stop()
+                raise SitlError(f"TCP port {instance.port} is in use: is SITL already running?")
+            instance.folder.mkdir(parents=True, exist_ok=True)
+            log = (instance.folder / "sitl.log").open("w")
+            instance.process = subprocess.Popen(
+                self.command(instance), cwd=instance.folder, stdin=subprocess.DEVNULL,
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                preexec_fn=_die_with_parent,
+            )  # fmt: skip
+            log.close()
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> None:
+        """Until every instance accepts TCP connections (SITL then serves MAVLink)."""
+        deadline = time.monotonic() + timeout
+        waiting = list(self.instances)
+        while waiting:
+            for instance in list(waiting):
+                if instance.process.poll() is not None:
+                    log = (instance.folder / "sitl.log").read_text()[-2000:]
+                    raise SitlError(f"SITL instance {instance.index} exited:\n{log}")
+                if _port_taken(instance.port):
+                    waiting.remove(instance)
+            if waiting and time.monotonic() > deadline:
+                raise SitlError(
+                    f"SITL instance(s) {[w.index for w in waiting]} not serving after {timeout:g} s"
+                )
+            time.sleep(0.2)
+
+    def fleet_document(self, scenario: str) -> dict[str, object]:
+        doc: dict[str, object] = {
+            "scenario": scenario,
+            "vehicles": [
+                {
+                    "url": inst.url,
+                    "sysid": inst.sysid,
+                    "uwb_node": inst.sysid,
+                    "origin": [round(float(c), 4) for c in self.origins[inst.index]],
+                }
+                for inst in self.instances
+            ],
+            "takeoff_altitude_m": self.world.spec.vehicle.takeoff_altitude_m,
+        }
+        if self.speedup != 1.0:
+            doc["speedup"] = self.speedup
+        return doc
+
+    def stop(self, timeout: float = 10.0) -> None:
+        for instance in self.instances:
+            if instance.process is not None and instance.process.poll() is None:
+                instance.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for instance in self.instances:
+            p = instance.process
+            if p is None:
+                continue
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _port_taken(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _die_with_parent() -> None:
+    """In each SITL child, before exec: SIGTERM it if gcs sitl dies, even by SIGKILL (Linux)."""
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--ardupilot", type=Path, metavar="ARDUCOPTER", help="SITL binary")
+    parser.add_argument("--count", type=int, required=True, help="number of instances")
+    parser.add_argument("--scenario", default="small", help="bundled name or YAML file")
+    parser.add_argument("--write-fleet", type=Path, required=True, help="fleet file to write")
+    parser.add_argument("--dir", type=Path, help="scratch directories (default: beside the fleet)")
+    parser.add_argument("--seed", type=int, default=0, help="start positions, as sim_vehicle's")
+    parser.add_argument("--speedup", type=float, default=1.0, help="SITL clock rate")
+    parser.add_argument("--defaults", type=Path, help="parameter defaults (default: copter.parm)")
+    parser.add_argument(
+        "--duration", type=float, help="stop after this many wall seconds (default: Ctrl-C)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    world = load_world(args.scenario)
+    folder = args.dir or args.write_fleet.resolve().parent / "sitl"
+    try:
+        fleet = ArduPilotSitl(
+            args.ardupilot, world, args.count, folder, seed=args.seed, speedup=args.speedup,
+            defaults=args.defaults,
+        )  # fmt: skip
+    except SitlError as exc:
+        print(f"gcs sitl: {exc}", file=sys.stderr)
+        return 2
+    stop = False
+
+    def on_signal(sig: int, frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    try:
+        fleet.start()
+        fleet.wait_ready()
+        scenario = args.scenario
+        if Path(scenario).exists():
+            scenario = str(Path(scenario).resolve())
+        doc = fleet.fleet_document(scenario)
+        tmp = args.write_fleet.with_name(f".{args.write_fleet.name}.tmp")
+        tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+        tmp.replace(args.write_fleet)  # atomically: a script may wait for it to appear
+        print(
+            f"gcs sitl: {args.count} ArduCopter SITL instance(s) on TCP "
+            f"{fleet.instances[0].port}..{fleet.instances[-1].port}, scenario "
+            f"{world.spec.name}; fleet file {args.write_fleet}; Ctrl-C stops them",
+            flush=True,
+        )
+        end = math.inf if args.duration is None else time.monotonic() + args.duration
+        while not stop and time.monotonic() < end:
+            dead = [i.index for i in fleet.instances if i.process.poll() is not None]
+            if dead:
+                print(f"gcs sitl: instance(s) {dead} exited; stopping", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+    except SitlError as exc:
+        print(f"gcs sitl: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        fleet.stop()
+        print("gcs sitl: stopped", flush=True)
+    return 0
