@@ -42,24 +42,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sim_vehicle.fleet import HOME_AMSL_M, geodetic
 from sim_vehicle.world import World, load_world
 
-ORIGIN_LAT_DEG = 47.397742  # the scenario frame's geodetic origin, as sim_vehicle's
-ORIGIN_LON_DEG = 8.545594
-ORIGIN_AMSL_M = 488.0
-EARTH_RADIUS_M = 6_371_000.0
 ARDUPILOT_BASE_PORT = 5760
 ARDUPILOT_PORT_STEP = 10
 READY_TIMEOUT_S = 60.0
-
-
-def geodetic(xy: np.ndarray) -> np.ndarray:
-    """(k, 2) latitude, longitude (deg) of scenario-frame points (x east, y north), flat earth."""
-    lat = ORIGIN_LAT_DEG + np.degrees(xy[:, 1] / EARTH_RADIUS_M)
-    lon = ORIGIN_LON_DEG + np.degrees(
-        xy[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
-    )
-    return np.stack([lat, lon], axis=1)
 
 
 def start_points(world: World, count: int, seed: int) -> np.ndarray:
@@ -112,7 +100,7 @@ class ArduPilotSitl:
         self.world = world
         self.speedup = speedup
         self.origins = start_points(world, count, seed)
-        self.homes = geodetic(self.origins)
+        self.homes = np.stack(geodetic(self.origins), axis=1)
         self.instances = [
             Instance(
                 i,
@@ -131,7 +119,7 @@ class ArduPilotSitl:
 
     def command(self, instance: Instance) -> list[str]:
         lat, lon = self.homes[instance.index]
-        home = f"{lat:.8f},{lon:.8f},{ORIGIN_AMSL_M:g},0"
+        home = f"{lat:.8f},{lon:.8f},{HOME_AMSL_M:g},0"
         cmd = [
             str(self.binary), "-w", "--model", "quad", "-I", str(instance.index),
             "--sysid", str(instance.sysid), "--home", home, "--defaults", str(self.defaults),

@@ -50,6 +50,26 @@ GLOBAL_POSITION_INT = FieldLayout.of(M.MAVLink_global_position_int_message)
 OBSTACLE_DISTANCE = FieldLayout.of(M.MAVLink_obstacle_distance_message)
 
 
+def geodetic(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Latitude and longitude (deg) of scenario-frame points (k, 2) (x east, y north), on a
+    flat earth around the scenario frame's geodetic origin (ORIGIN_LAT_DEG, ORIGIN_LON_DEG)."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    lat = ORIGIN_LAT_DEG + np.degrees(xy[:, 1] / EARTH_RADIUS_M)
+    lon = ORIGIN_LON_DEG + np.degrees(
+        xy[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
+    )
+    return lat, lon
+
+
+def scenario_xy(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`geodetic`: scenario-frame points (k, 2) of latitudes, longitudes."""
+    lat = np.asarray(lat_deg, dtype=float).reshape(-1)
+    lon = np.asarray(lon_deg, dtype=float).reshape(-1)
+    y = np.radians(lat - ORIGIN_LAT_DEG) * EARTH_RADIUS_M
+    x = np.radians(lon - ORIGIN_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))
+    return np.stack([x, y], axis=1)
+
+
 class Fleet:
     """All vehicles of one process, their true state and their MAVLink state machines."""
 
@@ -197,11 +217,7 @@ class Fleet:
 
     def geodetic(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latitude and longitude (deg) of scenario-frame points (k, 2), flat-earth."""
-        lat = ORIGIN_LAT_DEG + np.degrees(xy[:, 1] / EARTH_RADIUS_M)
-        lon = ORIGIN_LON_DEG + np.degrees(
-            xy[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
-        )
-        return lat, lon
+        return geodetic(xy)
 
     def on_ground(self, i: int) -> bool:
         return bool(self.pos[i, 2] <= GROUND_EPS)
