@@ -31,6 +31,10 @@ layout (checked against the node count as soon as that byte has arrived, so a co
 never stalls the stream), or a bad checksum, the decoder drops bytes up to the next 0x55 after
 the rejected one and goes on. Error kinds: ``garbage`` (one per run of bytes before a 0x55),
 ``unknown_mark``, ``bad_length``, ``bad_checksum``.
+
+Encoding: :func:`encode_nodeframe2`/:func:`encode_nodeframe3` write one frame;
+``encode_nodeframe2_batch``/``encode_nodeframe3_batch`` write many at once from numpy arrays
+(the same bytes; they live in ``_nlink_batch`` and load numpy only when first asked for).
 """
 
 from __future__ import annotations
@@ -291,6 +295,20 @@ def encode(frame: NodeFrame) -> bytes:
             f"NLink cannot encode frame kind {frame.kind!r}; use one of {list(_ENCODERS)}"
         )
     return encoder(frame)
+
+
+_BATCH = ("encode_nodeframe2_batch", "encode_nodeframe3_batch", "HEAD2_DTYPE", "HEAD3_DTYPE",
+          "NODE2_DTYPE", "NODE3_DTYPE")  # fmt: skip
+
+
+def __getattr__(name: str) -> object:
+    """The batch encoders (numpy), from ``_nlink_batch``: imported only when asked for, so that
+    decoding needs no numpy."""
+    if name in _BATCH:
+        from uwb_driver.protocols import _nlink_batch
+
+        return getattr(_nlink_batch, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 PROTOCOL = Protocol(
