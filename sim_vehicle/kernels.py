@@ -275,3 +275,133 @@ def close_pairs(xy: np.ndarray, members: np.ndarray, reach: float):
                     pairs[c, 0], pairs[c, 1] = min(i, j), max(i, j)
                     c += 1
     return math.sqrt(least), pairs
+
+
+# ----- UWB model: segments through convex pieces of material (uwb_model.MaterialMap) ----------
+@njit(cache=True)
+def _piece_share(px, py, dx, dy, normal, offset, k):
+    """Share of the segment p → p + d inside convex piece k (Cyrus–Beck against its
+    half-planes nᵀx ≤ c): the numbers of MaterialMap's numpy clipping, one side at a time,
+    stopping as soon as the answer is 0 (a side it lies wholly outside, or an empty interval,
+    which further sides only shrink)."""
+    t_in, t_out = -np.inf, np.inf
+    for s in range(normal.shape[1]):
+        nx, ny = normal[k, s, 0], normal[k, s, 1]
+        num = offset[k, s] - (px * nx + py * ny)
+        den = dx * nx + dy * ny
+        if abs(den) <= 1e-12:
+            if num < 0.0:
+                return 0.0
+            continue
+        if den < 0.0:
+            t_in = max(t_in, num / den)
+        else:
+            t_out = min(t_out, num / den)
+        if max(t_in, 0.0) >= min(t_out, 1.0):
+            return 0.0
+    lo, hi = max(t_in, 0.0), min(t_out, 1.0)
+    return hi - lo if hi > lo else 0.0
+
+
+@njit(cache=True)
+def _apart(ax, ay, bx, by, box, k, margin):
+    """The segment's bounding box and piece k's (x0, y0, x1, y1) are more than margin apart."""
+    return (
+        min(ax, bx) - margin > box[k, 2]
+        or max(ax, bx) + margin < box[k, 0]
+        or min(ay, by) - margin > box[k, 3]
+        or max(ay, by) + margin < box[k, 1]
+    )
+
+
+@njit(cache=True)
+def inside_fractions(
+    a: np.ndarray,
+    b: np.ndarray,
+    normal: np.ndarray,
+    offset: np.ndarray,
+    box: np.ndarray,
+    margin: float,
+) -> np.ndarray:
+    """(M, P): the share of each segment a→b inside each convex piece.
+
+    Equals the numpy Cyrus–Beck it replaces: ``num = c − np.einsum("mi,psi->mps", a, n)``,
+    ``den = np.einsum("mi,psi->mps", b − a, n)``, sides with |den| ≤ 1e-12 parallel (and the
+    segment outside if num < 0 on one), t_in/t_out the max/min of num/den over entering/leaving
+    sides, share ``np.clip(min(t_out, 1) − max(t_in, 0), 0, None)``. A piece whose bounding box
+    lies more than ``margin`` from the segment's is 0 without clipping (there Cyrus–Beck gives
+    0 as well, the margin being far above its rounding).
+    """
+    m, pieces = a.shape[0], normal.shape[0]
+    out = np.zeros((m, pieces))
+    for i in range(m):
+        ax, ay, bx, by = a[i, 0], a[i, 1], b[i, 0], b[i, 1]
+        dx, dy = bx - ax, by - ay
+        for k in range(pieces):
+            if not _apart(ax, ay, bx, by, box, k, margin):
+                out[i, k] = _piece_share(ax, ay, dx, dy, normal, offset, k)
+    return out
+
+
+@njit(cache=True)
+def material_free(
+    a: np.ndarray,
+    b: np.ndarray,
+    obstacle_normal: np.ndarray,
+    obstacle_offset: np.ndarray,
+    obstacle_box: np.ndarray,
+    floor_normal: np.ndarray,
+    floor_offset: np.ndarray,
+    floor_box: np.ndarray,
+    margin: float,
+    limit: float,
+) -> np.ndarray:
+    """(M,) int8: whether segment a→b has no more than ``limit`` metres in material.
+
+    ``MaterialMap.clear``'s test, ``fractions(a, b).sum(axis=1) · |b − a| ≤ limit`` (shares
+    from :func:`inside_fractions`; the outside of the floor is 1 − the share inside its pieces,
+    clipped to [0, 1]), stopping at the first obstacle piece that settles it. 1: clear, 0: not;
+    2 where the total is within 1e-9 (relative) of the limit, where another summation order
+    could decide otherwise: the caller sums those as numpy does.
+    """
+    m = a.shape[0]
+    out = np.empty(m, dtype=np.int8)
+    above, below = limit * (1.0 + 1e-9), limit * (1.0 - 1e-9)
+    for i in range(m):
+        ax, ay, bx, by = a[i, 0], a[i, 1], b[i, 0], b[i, 1]
+        dx, dy = bx - ax, by - ay
+        length = math.sqrt(dx * dx + dy * dy)
+        total = 0.0
+        state = 1
+        for k in range(obstacle_normal.shape[0]):
+            if not _apart(ax, ay, bx, by, obstacle_box, k, margin):
+                total += _piece_share(ax, ay, dx, dy, obstacle_normal, obstacle_offset, k)
+                if total * length > above:
+                    state = 0
+                    break
+        if state:
+            inside = 0.0
+            for k in range(floor_normal.shape[0]):
+                if not _apart(ax, ay, bx, by, floor_box, k, margin):
+                    inside += _piece_share(ax, ay, dx, dy, floor_normal, floor_offset, k)
+            total += min(max(1.0 - inside, 0.0), 1.0)
+            v = total * length
+            state = 0 if v > above else 1 if v < below else 2
+        out[i] = state
+    return out
+
+
+@njit(cache=True)
+def through_corners(paths: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(U, V): ``(paths[None] + reach[:, None]).min(-1)``, the least paths[i, j] + reach[u, j]
+    over j (corners the point does not see, reach inf, are skipped: they add inf)."""
+    u_count, v = reach.shape[0], paths.shape[0]
+    out = np.full((u_count, v), np.inf)
+    for u in range(u_count):
+        for j in range(v):
+            r = reach[u, j]
+            if r == np.inf:
+                continue
+            for i in range(v):
+                out[u, i] = min(out[u, i], paths[i, j] + r)
+    return out

@@ -108,12 +108,15 @@ import shapely
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from . import kernels
+
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 NLOS_HINT_DB = 6.0  # rx − fp above this suggests NLOS (Decawave APS006 Part 3)
 NLOS_MIN_GAP_DB = 6.5  # every NLOS gap exceeds this, so it still reads > 6 dB in 0.5 dB steps
 LOS_MAX_GAP_DB = 5.5  # every LOS gap is at most this, so it never reads > 6 dB
 CHORD_EPS_M = 1e-6  # a chord shorter than this is a graze, not a crossing
 REACH_CACHE_POINTS = 20_000  # corner visibility kept for this many end points (≈ 20 MB)
+BOX_MARGIN_M = 1e-6  # a piece whose box is farther than this from a segment's is not clipped
 INTERFACE_LOSS_DB = 0.72  # normal-incidence air→concrete transmission loss, 1 − |Γ|², εr 5.24
 
 
@@ -180,6 +183,9 @@ class MaterialMap:
     overlap is counted once); region R − 1 is everything outside the floor outline. The chord of
     a segment through a convex piece comes from Cyrus–Beck clipping against its half-planes
     nᵀx ≤ c; the outside chord is the segment length minus its chord inside the floor's pieces.
+    The clipping is compiled (``kernels.inside_fractions``, and ``kernels.material_free`` for
+    :meth:`clear`, which stops at the first piece that settles it), with the numbers of the
+    numpy form it replaced.
     """
 
     _cache: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
@@ -195,9 +201,12 @@ class MaterialMap:
                 pieces.append(ring)
                 owner.append(k)
         self._obstacle = self._half_planes(pieces)
+        self._obstacle_box = self._boxes(pieces)
         self._owner = np.zeros((len(pieces), self.regions))
         self._owner[np.arange(len(pieces)), owner] = 1.0
-        self._floor = self._half_planes(_convex_pieces(area))
+        floor = _convex_pieces(area)
+        self._floor = self._half_planes(floor)
+        self._floor_box = self._boxes(floor)
         # Shortest paths around the material bend only at free space's reflex corners.
         free = area.difference(taken)
         self.corners = _reflex_corners(free)
@@ -226,30 +235,35 @@ class MaterialMap:
         return normal, offset
 
     @staticmethod
-    def _inside_fraction(a, b, planes, chunk: int = 16384) -> np.ndarray:
+    def _boxes(rings: list[np.ndarray]) -> np.ndarray:
+        """(P, 4) bounding boxes (x0, y0, x1, y1) of the pieces, for the kernels' early-outs."""
+        return np.array([[*r.min(axis=0), *r.max(axis=0)] for r in rings]).reshape(-1, 4)
+
+    @staticmethod
+    def _inside_fraction(a, b, planes, boxes) -> np.ndarray:
         """(M, P): the share of each segment a→b inside each convex piece (Cyrus–Beck)."""
         normal, offset = planes
-        out = np.zeros((len(a), len(normal)))
-        if not len(normal):
-            return out
-        for i in range(0, len(a), chunk):
-            p, d = a[i : i + chunk], b[i : i + chunk] - a[i : i + chunk]
-            num = offset[None] - np.einsum("mi,psi->mps", p, normal)
-            den = np.einsum("mi,psi->mps", d, normal)
-            parallel = np.abs(den) <= 1e-12
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = num / np.where(parallel, 1.0, den)
-            t_in = np.where(~parallel & (den < 0), t, -np.inf).max(axis=-1)
-            t_out = np.where(~parallel & (den > 0), t, np.inf).min(axis=-1)
-            outside = (parallel & (num < 0)).any(axis=-1)
-            frac = np.clip(np.minimum(t_out, 1.0) - np.maximum(t_in, 0.0), 0.0, None)
-            out[i : i + chunk] = np.where(outside, 0.0, frac)
-        return out
+        return kernels.inside_fractions(
+            np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float),
+            normal, offset, boxes, BOX_MARGIN_M,
+        )  # fmt: skip
 
     def clear(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(M,) bool: the segment a→b passes through no material (chord below ``CHORD_EPS_M``)."""
-        length = np.linalg.norm(np.asarray(b, float) - np.asarray(a, float), axis=-1)
-        return self.fractions(a, b).sum(axis=1) * length.reshape(-1) <= CHORD_EPS_M
+        """(M,) bool: the segment a→b passes through no material (chord below ``CHORD_EPS_M``):
+        ``fractions(a, b).sum(axis=1) · |b − a| ≤ CHORD_EPS_M``, asked piece by piece, each
+        segment only until the answer is certain."""
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+        state = kernels.material_free(
+            a, b, *self._obstacle, self._obstacle_box, *self._floor, self._floor_box,
+            BOX_MARGIN_M, CHORD_EPS_M,
+        )  # fmt: skip
+        out = state == 1
+        close = np.flatnonzero(state == 2)  # within rounding of the limit: sum as numpy does
+        if close.size:
+            length = np.linalg.norm(b[close] - a[close], axis=-1)
+            out[close] = self.fractions(a[close], b[close]).sum(axis=1) * length <= CHORD_EPS_M
+        return out
 
     def _shortest_paths(self) -> np.ndarray:
         """(V, V) shortest free-space path lengths between corners (inf where none)."""
@@ -273,9 +287,7 @@ class MaterialMap:
             q = np.tile(v, (len(new), 1))
             dist = np.where(self.clear(p, q), np.linalg.norm(q - p, axis=1), np.inf)
             reach = dist.reshape(len(new), len(v))
-            onward = np.empty_like(reach)
-            for k in range(0, len(new), 256):
-                onward[k : k + 256] = (self._corner_paths[None] + reach[k : k + 256, None]).min(-1)
+            onward = kernels.through_corners(self._corner_paths, reach)
             for i, r, o in zip(missing, reach, onward, strict=True):
                 rows[i] = (r, o)
                 self._reach_cache[points[i].tobytes()] = rows[i]
@@ -314,8 +326,8 @@ class MaterialMap:
         """(M, R): the share of each floor-plane segment a→b (M, 2 each) inside each region."""
         a = np.asarray(a, dtype=float).reshape(-1, 2)
         b = np.asarray(b, dtype=float).reshape(-1, 2)
-        out = self._inside_fraction(a, b, self._obstacle) @ self._owner
-        inside_floor = self._inside_fraction(a, b, self._floor).sum(axis=1)
+        out = self._inside_fraction(a, b, self._obstacle, self._obstacle_box) @ self._owner
+        inside_floor = self._inside_fraction(a, b, self._floor, self._floor_box).sum(axis=1)
         out[:, -1] = np.clip(1.0 - inside_floor, 0.0, 1.0)
         return out
 

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from sim_vehicle import kernels
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
+from sim_vehicle.uwb_model import CHORD_EPS_M, MaterialMap
 from sim_vehicle.world import (
     ObstacleSpec,
     ScenarioSpec,
@@ -268,3 +269,128 @@ def test_close_pairs_are_what_ckdtree_finds(xy, reach):
         assert {tuple(p) for p in pairs.tolist()} == {
             (int(some[a]), int(some[b])) for a, b in sub.query_pairs(reach)
         }
+
+
+# ----- UWB model: chords through material (uwb_model.MaterialMap) ------------------------------
+def _reference_inside_fraction(a, b, planes, chunk: int = 16384) -> np.ndarray:
+    """The numpy Cyrus–Beck the kernel replaced: (M, P) share of each segment in each piece."""
+    normal, offset = planes
+    out = np.zeros((len(a), len(normal)))
+    if not len(normal):
+        return out
+    for i in range(0, len(a), chunk):
+        p, d = a[i : i + chunk], b[i : i + chunk] - a[i : i + chunk]
+        num = offset[None] - np.einsum("mi,psi->mps", p, normal)
+        den = np.einsum("mi,psi->mps", d, normal)
+        parallel = np.abs(den) <= 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / np.where(parallel, 1.0, den)
+        t_in = np.where(~parallel & (den < 0), t, -np.inf).max(axis=-1)
+        t_out = np.where(~parallel & (den > 0), t, np.inf).min(axis=-1)
+        outside = (parallel & (num < 0)).any(axis=-1)
+        frac = np.clip(np.minimum(t_out, 1.0) - np.maximum(t_in, 0.0), 0.0, None)
+        out[i : i + chunk] = np.where(outside, 0.0, frac)
+    return out
+
+
+def _reference_fractions(materials, a, b):
+    out = _reference_inside_fraction(a, b, materials._obstacle) @ materials._owner
+    inside_floor = _reference_inside_fraction(a, b, materials._floor).sum(axis=1)
+    out[:, -1] = np.clip(1.0 - inside_floor, 0.0, 1.0)
+    return out
+
+
+def _reference_material_clear(materials, a, b):
+    length = np.linalg.norm(b - a, axis=-1)
+    return _reference_fractions(materials, a, b).sum(axis=1) * length <= CHORD_EPS_M
+
+
+def _material_map(world: World) -> MaterialMap:
+    return MaterialMap(world.area, world.obstacles)
+
+
+MATERIALS = {name: _material_map(world) for name, world in WORLDS.items()}
+
+
+def _assert_same_chords(materials: MaterialMap, a: np.ndarray, b: np.ndarray) -> None:
+    got, want = materials.fractions(a, b), _reference_fractions(materials, a, b)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert got.tobytes() == want.tobytes()  # in fact bit for bit
+    assert np.array_equal(materials.clear(a, b), _reference_material_clear(materials, a, b))
+
+
+@pytest.mark.parametrize("name", sorted(WORLDS))
+def test_material_chords_are_the_numpy_clipping(name):
+    world, materials = WORLDS[name], MATERIALS[name]
+    rng = np.random.default_rng(8)
+    pts = _awkward_points(world, rng, 2000)
+    corners = np.concatenate([materials.corners, world.edge_a])
+    pts = np.concatenate([pts, corners])
+    a = pts[rng.integers(0, len(pts), 20000)]
+    b = pts[rng.integers(0, len(pts), 20000)]
+    b[:50] = a[:50]  # zero length
+    ends = rng.integers(0, len(world.edge_a), 100)  # along a wall, and beyond it
+    a[100:200], b[100:200] = world.edge_a[ends], world.edge_b[ends]
+    a[200:300] = 2 * world.edge_a[ends] - world.edge_b[ends]
+    b[200:300] = 2 * world.edge_b[ends] - world.edge_a[ends]
+    b[300:400] = a[300:400] + rng.normal(0, 1e-9, (100, 2))  # a few ulps to a nanometre
+    _assert_same_chords(materials, a, b)
+
+
+@pytest.mark.parametrize("name", sorted(WORLDS))
+def test_corner_reach_is_the_numpy_visibility(name):
+    """Each point's straight distance to the corners it sees, and onward through each corner."""
+    world, materials = WORLDS[name], MATERIALS[name]
+    v = materials.corners
+    pts = _awkward_points(world, np.random.default_rng(9), 150)[:400]
+    reach, onward = materials._reach(pts)
+    p, q = np.repeat(pts, len(v), axis=0), np.tile(v, (len(pts), 1))
+    seen = _reference_material_clear(materials, p, q)
+    want = np.where(seen, np.linalg.norm(q - p, axis=1), np.inf).reshape(len(pts), len(v))
+    assert reach.tobytes() == want.tobytes()
+    want_onward = (materials._corner_paths[None] + want[:, None]).min(-1)
+    assert onward.tobytes() == want_onward.tobytes()
+
+
+material_ends = st.one_of(
+    st.tuples(st.floats(-1, 31), st.floats(-1, 25)),
+    st.tuples(st.sampled_from([0.0, 4.0, 6.0, 10.0, 14.0, 18.0, 30.0]), st.floats(-1, 25)),
+    st.tuples(st.floats(-1, 31), st.sampled_from([0.0, 2.0, 9.0, 16.0, 18.0, 24.0])),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(p=material_ends, q=material_ends, f=st.floats(0, 1), nudge=st.sampled_from([0.0, 1e-13]))
+def test_material_chords_agree_with_numpy_on_awkward_segments(p, q, f, nudge):
+    """Free segments, from a vertex, from a point on a wall, along a wall, a few ulps long."""
+    world, materials = WORLDS["odd"], MATERIALS["odd"]
+    e = int(f * (len(world.edge_a) - 1))
+    on = world.edge_a[e] + f * (world.edge_b[e] - world.edge_a[e])
+    a = np.array([p, world.edge_a[e], on, on, world.edge_a[e], p])
+    b = np.array([q, q, q, world.edge_b[e], 2 * world.edge_b[e] - world.edge_a[e], p])
+    b = b + nudge
+    _assert_same_chords(materials, a, b)
+
+
+@pytest.mark.parametrize("name", ["odd", "paper"])
+def test_material_clear_decides_chords_at_the_limit_as_numpy_sums_them(name):
+    """Segments that end CHORD_EPS_M (give or take an ulp or two) past a wall."""
+    world, materials = WORLDS[name], MATERIALS[name]
+    mid = 0.5 * (world.edge_a + world.edge_b)
+    edge = world.edge_b - world.edge_a
+    keep = np.hypot(*edge.T) > 1e-3
+    mid, edge = mid[keep], edge[keep]
+    n = np.stack([-edge[:, 1], edge[:, 0]], axis=1) / np.hypot(*edge.T)[:, None]
+    depth = CHORD_EPS_M * np.array([0.5, 1 - 1e-12, 1 - 1e-15, 1.0, 1 + 1e-15, 1 + 1e-12, 2.0])
+    a, b = [], []
+    for sign in (1.0, -1.0):
+        for d in depth:
+            a.append(mid + sign * n)
+            b.append(mid - sign * d * n)
+    a, b = np.concatenate(a), np.concatenate(b)
+    _assert_same_chords(materials, a, b)
+    state = kernels.material_free(
+        a, b, *materials._obstacle, materials._obstacle_box, *materials._floor,
+        materials._floor_box, 1e-6, CHORD_EPS_M,
+    )  # fmt: skip
+    assert (state == 2).any() and (state == 0).any() and (state == 1).any()
