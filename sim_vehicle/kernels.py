@@ -304,14 +304,34 @@ def _piece_share(px, py, dx, dy, normal, offset, k):
 
 
 @njit(cache=True)
-def _apart(ax, ay, bx, by, box, k, margin):
-    """The segment's bounding box and piece k's (x0, y0, x1, y1) are more than margin apart."""
+def _bounds(ax, ay, dx, dy, margin):
+    """The segment a → a + d's bounding box widened by ``margin``, and margin·|d|, for
+    :func:`_apart`."""
+    bx, by = ax + dx, ay + dy
+    reach = margin * math.sqrt(dx * dx + dy * dy)
     return (
-        min(ax, bx) - margin > box[k, 2]
-        or max(ax, bx) + margin < box[k, 0]
-        or min(ay, by) - margin > box[k, 3]
-        or max(ay, by) + margin < box[k, 1]
+        min(ax, bx) - margin,
+        max(ax, bx) + margin,
+        min(ay, by) - margin,
+        max(ay, by) + margin,
+        reach,
     )
+
+
+@njit(cache=True)
+def _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, box, k):
+    """Piece k's bounding box (x0, y0, x1, y1) lies more than the margin from the segment
+    a → a + d: beyond the segment's own box (x0…x1, y0…y1, widened by it), or wholly on one
+    side of the segment's line (each corner's cross product, |d| × its distance, beyond
+    ``reach`` = margin·|d|)."""
+    kx0, ky0, kx1, ky1 = box[k, 0], box[k, 1], box[k, 2], box[k, 3]
+    if x0 > kx1 or x1 < kx0 or y0 > ky1 or y1 < ky0:
+        return True
+    c0 = dx * (ky0 - ay) - dy * (kx0 - ax)
+    c1 = dx * (ky0 - ay) - dy * (kx1 - ax)
+    c2 = dx * (ky1 - ay) - dy * (kx0 - ax)
+    c3 = dx * (ky1 - ay) - dy * (kx1 - ax)
+    return min(min(c0, c1), min(c2, c3)) > reach or max(max(c0, c1), max(c2, c3)) < -reach
 
 
 @njit(cache=True)
@@ -335,12 +355,66 @@ def inside_fractions(
     m, pieces = a.shape[0], normal.shape[0]
     out = np.zeros((m, pieces))
     for i in range(m):
-        ax, ay, bx, by = a[i, 0], a[i, 1], b[i, 0], b[i, 1]
-        dx, dy = bx - ax, by - ay
+        ax, ay = a[i, 0], a[i, 1]
+        dx, dy = b[i, 0] - ax, b[i, 1] - ay
+        x0, x1, y0, y1, reach = _bounds(ax, ay, dx, dy, margin)
         for k in range(pieces):
-            if not _apart(ax, ay, bx, by, box, k, margin):
+            if not _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, box, k):
                 out[i, k] = _piece_share(ax, ay, dx, dy, normal, offset, k)
     return out
+
+
+@njit(cache=True)
+def region_fractions(
+    a: np.ndarray,
+    b: np.ndarray,
+    obstacle_normal: np.ndarray,
+    obstacle_offset: np.ndarray,
+    obstacle_box: np.ndarray,
+    owner: np.ndarray,
+    regions: int,
+    floor_normal: np.ndarray,
+    floor_offset: np.ndarray,
+    floor_box: np.ndarray,
+    margin: float,
+) -> np.ndarray:
+    """(M, R): ``MaterialMap.fractions`` where every region is one convex piece and so is the
+    floor: piece k's :func:`inside_fractions` share in column owner[k] (what the one-hot
+    ``@ owner`` gives), and in the last column ``np.clip(1 − floor share, 0, 1)``."""
+    m = a.shape[0]
+    out = np.zeros((m, regions))
+    for i in range(m):
+        ax, ay = a[i, 0], a[i, 1]
+        dx, dy = b[i, 0] - ax, b[i, 1] - ay
+        x0, x1, y0, y1, reach = _bounds(ax, ay, dx, dy, margin)
+        for k in range(obstacle_normal.shape[0]):
+            if not _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, obstacle_box, k):
+                out[i, owner[k]] = _piece_share(ax, ay, dx, dy, obstacle_normal, obstacle_offset, k)
+        inside = 0.0
+        if not _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, floor_box, 0):
+            inside = _piece_share(ax, ay, dx, dy, floor_normal, floor_offset, 0)
+        out[i, regions - 1] = min(max(1.0 - inside, 0.0), 1.0)
+    return out
+
+
+@njit(cache=True, inline="always")
+def _free_state(ax, ay, bx, by, on, oc, ob, fn, fc, fb, margin, above, below):
+    """(state, |b − a|) of one segment for :func:`material_free`."""
+    dx, dy = bx - ax, by - ay
+    length = math.sqrt(dx * dx + dy * dy)
+    x0, x1, y0, y1, reach = _bounds(ax, ay, dx, dy, margin)
+    total = 0.0
+    for k in range(on.shape[0]):
+        if not _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, ob, k):
+            total += _piece_share(ax, ay, dx, dy, on, oc, k)
+            if total * length > above:
+                return 0, length
+    inside = 0.0
+    for k in range(fn.shape[0]):
+        if not _apart(ax, ay, dx, dy, x0, x1, y0, y1, reach, fb, k):
+            inside += _piece_share(ax, ay, dx, dy, fn, fc, k)
+    v = (total + min(max(1.0 - inside, 0.0), 1.0)) * length
+    return (0 if v > above else 1 if v < below else 2), length
 
 
 @njit(cache=True)
@@ -364,30 +438,59 @@ def material_free(
     2 where the total is within 1e-9 (relative) of the limit, where another summation order
     could decide otherwise: the caller sums those as numpy does.
     """
-    m = a.shape[0]
-    out = np.empty(m, dtype=np.int8)
+    out = np.empty(a.shape[0], dtype=np.int8)
     above, below = limit * (1.0 + 1e-9), limit * (1.0 - 1e-9)
-    for i in range(m):
-        ax, ay, bx, by = a[i, 0], a[i, 1], b[i, 0], b[i, 1]
-        dx, dy = bx - ax, by - ay
-        length = math.sqrt(dx * dx + dy * dy)
-        total = 0.0
-        state = 1
-        for k in range(obstacle_normal.shape[0]):
-            if not _apart(ax, ay, bx, by, obstacle_box, k, margin):
-                total += _piece_share(ax, ay, dx, dy, obstacle_normal, obstacle_offset, k)
-                if total * length > above:
-                    state = 0
-                    break
-        if state:
-            inside = 0.0
-            for k in range(floor_normal.shape[0]):
-                if not _apart(ax, ay, bx, by, floor_box, k, margin):
-                    inside += _piece_share(ax, ay, dx, dy, floor_normal, floor_offset, k)
-            total += min(max(1.0 - inside, 0.0), 1.0)
-            v = total * length
-            state = 0 if v > above else 1 if v < below else 2
-        out[i] = state
+    for i in range(a.shape[0]):
+        out[i], _ = _free_state(
+            a[i, 0], a[i, 1], b[i, 0], b[i, 1], obstacle_normal, obstacle_offset, obstacle_box,
+            floor_normal, floor_offset, floor_box, margin, above, below,
+        )  # fmt: skip
+    return out
+
+
+@njit(cache=True)
+def corner_sight(
+    points: np.ndarray,
+    corners: np.ndarray,
+    obstacle_normal: np.ndarray,
+    obstacle_offset: np.ndarray,
+    obstacle_box: np.ndarray,
+    floor_normal: np.ndarray,
+    floor_offset: np.ndarray,
+    floor_box: np.ndarray,
+    margin: float,
+    limit: float,
+):
+    """(U, V) distance from each point to each corner it sees, inf where hidden, and the
+    (U, V) int8 :func:`material_free` state of each point→corner segment (2: undecided, its
+    distance left inf for the caller). The distance is ``np.linalg.norm(corner − point)``."""
+    u_count, v = points.shape[0], corners.shape[0]
+    dist = np.full((u_count, v), np.inf)
+    state = np.empty((u_count, v), dtype=np.int8)
+    above, below = limit * (1.0 + 1e-9), limit * (1.0 - 1e-9)
+    for u in range(u_count):
+        px, py = points[u, 0], points[u, 1]
+        for j in range(v):
+            s, length = _free_state(
+                px, py, corners[j, 0], corners[j, 1], obstacle_normal, obstacle_offset,
+                obstacle_box, floor_normal, floor_offset, floor_box, margin, above, below,
+            )  # fmt: skip
+            state[u, j] = s
+            if s == 1:
+                dist[u, j] = length
+    return dist, state
+
+
+@njit(cache=True)
+def shortest_detours(from_a: np.ndarray, ia: np.ndarray, via: np.ndarray, ib: np.ndarray):
+    """(M,): ``(from_a[ia] + via[ib]).min(axis=1)``."""
+    out = np.empty(ia.shape[0])
+    for k in range(ia.shape[0]):
+        best = np.inf
+        ra, rb = ia[k], ib[k]
+        for i in range(from_a.shape[1]):
+            best = min(best, from_a[ra, i] + via[rb, i])
+        out[k] = best
     return out
 
 

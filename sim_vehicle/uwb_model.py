@@ -99,7 +99,6 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
@@ -204,14 +203,21 @@ class MaterialMap:
         self._obstacle_box = self._boxes(pieces)
         self._owner = np.zeros((len(pieces), self.regions))
         self._owner[np.arange(len(pieces)), owner] = 1.0
+        self._owner_index = np.array(owner, dtype=np.int64)
         floor = _convex_pieces(area)
         self._floor = self._half_planes(floor)
         self._floor_box = self._boxes(floor)
+        # Every obstacle one convex piece, and the floor too: no sums over pieces to order.
+        self._one_piece_each = len(floor) == 1 and len(set(owner)) == len(owner)
         # Shortest paths around the material bend only at free space's reflex corners.
         free = area.difference(taken)
         self.corners = _reflex_corners(free)
         self._corner_paths = self._shortest_paths()
-        self._reach_cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # Corner reach per end point (_reach): rows (slots, 2, V), slot of each point's bytes.
+        self._reach_rows = np.zeros((0, 2, len(self.corners)))
+        self._reach_slot: dict[bytes, int] = {}
+        self._reach_keys: list[bytes] = []  # the point held in each slot
+        self._reach_next = 0
 
     @classmethod
     def of(cls, world: SegmentWorld) -> MaterialMap:
@@ -278,26 +284,55 @@ class MaterialMap:
         """(U, V) each: straight distance from each point to each corner it sees (inf if
         hidden), and the shortest distance onward to the point *through* each corner i,
         min_j G_ij + reach_j. Cached per point: base stations stand still for many calls."""
-        rows = [self._reach_cache.get(p.tobytes()) for p in points]
-        missing = [i for i, r in enumerate(rows) if r is None]
-        if missing:
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+        raw = points.tobytes()
+        keys = [raw[k : k + 16] for k in range(0, len(raw), 16)]
+        slot_of = self._reach_slot
+        slots = np.array([slot_of.get(key, -1) for key in keys], dtype=np.int64)
+        out = np.empty((len(keys), *self._reach_rows.shape[1:]))
+        hit = slots >= 0
+        out[hit] = self._reach_rows[slots[hit]]
+        missing = np.flatnonzero(~hit)
+        if missing.size:
             v = self.corners
             new = points[missing]
-            p = np.repeat(new, len(v), axis=0)
-            q = np.tile(v, (len(new), 1))
-            dist = np.where(self.clear(p, q), np.linalg.norm(q - p, axis=1), np.inf)
-            reach = dist.reshape(len(new), len(v))
-            onward = kernels.through_corners(self._corner_paths, reach)
-            for i, r, o in zip(missing, reach, onward, strict=True):
-                rows[i] = (r, o)
-                self._reach_cache[points[i].tobytes()] = rows[i]
-            while len(self._reach_cache) > REACH_CACHE_POINTS:
-                self._reach_cache.popitem(last=False)
-        return np.array([r for r, _ in rows]), np.array([o for _, o in rows])
+            reach, state = kernels.corner_sight(
+                new, v, *self._obstacle, self._obstacle_box, *self._floor, self._floor_box,
+                BOX_MARGIN_M, CHORD_EPS_M,
+            )  # fmt: skip
+            u, j = np.nonzero(state == 2)  # within rounding of the limit: as clear() decides
+            if u.size:
+                seen = self.clear(new[u], v[j])
+                reach[u[seen], j[seen]] = np.linalg.norm(v[j[seen]] - new[u[seen]], axis=1)
+            rows = np.stack([reach, kernels.through_corners(self._corner_paths, reach)], axis=1)
+            out[missing] = rows
+            self._keep_reach([keys[i] for i in missing.tolist()], rows)
+        return out[:, 0], out[:, 1]
 
-    def detour(
-        self, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None, chunk: int = 4096
-    ) -> np.ndarray:
+    def _keep_reach(self, keys: list[bytes], rows: np.ndarray) -> None:
+        """Cache ``rows`` (n, 2, V) under ``keys``, overwriting the oldest once
+        ``REACH_CACHE_POINTS`` are kept (a ring of slots)."""
+        keys, rows = keys[-REACH_CACHE_POINTS:], rows[-REACH_CACHE_POINTS:]
+        start = self._reach_next
+        slots = (start + np.arange(len(keys))) % REACH_CACHE_POINTS
+        self._reach_next = int(slots[-1]) + 1
+        store, need = self._reach_rows, int(slots.max()) + 1
+        if need > len(store):  # grow by doubling, up to the cap
+            size = min(REACH_CACHE_POINTS, max(need, 2 * len(store)))
+            grown = np.empty((size, *store.shape[1:]))
+            grown[: len(store)] = store
+            self._reach_rows = store = grown
+            self._reach_keys += [b""] * (size - len(self._reach_keys))
+        store[slots] = rows
+        slot_of, owner = self._reach_slot, self._reach_keys
+        for s, key in zip(slots.tolist(), keys, strict=True):
+            old = owner[s]
+            if slot_of.get(old) == s:
+                del slot_of[old]
+            owner[s] = key
+            slot_of[key] = s
+
+    def detour(self, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None) -> np.ndarray:
         """(M,) length of the shortest path a→b through free space (floor plane), inf if none.
 
         The visibility-graph shortest path: straight where a sees b, else a → corner … corner →
@@ -317,15 +352,18 @@ class MaterialMap:
         ub, ib = _unique_points(b[blocked])
         from_a, _ = self._reach(ua)
         _, via = self._reach(ub)  # via[u, i] = min_j G_ij + |v_j − b_u|
-        for k in range(0, blocked.size, chunk):
-            sl = slice(k, k + chunk)
-            out[blocked[sl]] = (from_a[ia[sl]] + via[ib[sl]]).min(axis=1)
+        out[blocked] = kernels.shortest_detours(from_a, ia, via, ib)
         return out
 
     def fractions(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(M, R): the share of each floor-plane segment a→b (M, 2 each) inside each region."""
-        a = np.asarray(a, dtype=float).reshape(-1, 2)
-        b = np.asarray(b, dtype=float).reshape(-1, 2)
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+        if self._one_piece_each:  # the same numbers in one pass
+            return kernels.region_fractions(
+                a, b, *self._obstacle, self._obstacle_box, self._owner_index, self.regions,
+                *self._floor, self._floor_box, BOX_MARGIN_M,
+            )  # fmt: skip
         out = self._inside_fraction(a, b, self._obstacle, self._obstacle_box) @ self._owner
         inside_floor = self._inside_fraction(a, b, self._floor, self._floor_box).sum(axis=1)
         out[:, -1] = np.clip(1.0 - inside_floor, 0.0, 1.0)

@@ -13,7 +13,7 @@ from hypothesis.extra import numpy as hnp
 from numba import njit
 from scipy.spatial import cKDTree
 
-from sim_vehicle import kernels
+from sim_vehicle import kernels, uwb_model
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
 from sim_vehicle.uwb_model import CHORD_EPS_M, MaterialMap
 from sim_vehicle.world import (
@@ -309,7 +309,29 @@ def _material_map(world: World) -> MaterialMap:
     return MaterialMap(world.area, world.obstacles)
 
 
-MATERIALS = {name: _material_map(world) for name, world in WORLDS.items()}
+def _lshape_world() -> World:
+    """A non-convex floor and an L-shaped obstacle overlapping a rectangle: regions of several
+    convex pieces (summed by ``@ owner``), a floor of several (summed by numpy)."""
+    spec = ScenarioSpec(
+        name="lshape",
+        area=[(0, 0), (30, 0), (30, 10), (10, 10), (10, 30), (0, 30)],
+        obstacles=[
+            ObstacleSpec(polygon=[(12, 2), (20, 2), (20, 8), (18, 8), (18, 4), (12, 4)]),
+            ObstacleSpec(rect=(16, 3, 24, 6)),  # overlaps the L: its own share is what is left
+            ObstacleSpec(rect=(2, 20, 14, 22)),  # half outside the floor
+        ],
+        start_box=StartBoxSpec(min=(1, 1), max=(5, 5)),
+        uavs=3,
+    )
+    return World(spec)
+
+
+MATERIAL_WORLDS = {**WORLDS, "lshape": _lshape_world()}
+MATERIALS = {name: _material_map(world) for name, world in MATERIAL_WORLDS.items()}
+
+
+def test_worlds_cover_one_piece_and_many_piece_regions():
+    assert MATERIALS["paper"]._one_piece_each and not MATERIALS["lshape"]._one_piece_each
 
 
 def _assert_same_chords(materials: MaterialMap, a: np.ndarray, b: np.ndarray) -> None:
@@ -319,9 +341,9 @@ def _assert_same_chords(materials: MaterialMap, a: np.ndarray, b: np.ndarray) ->
     assert np.array_equal(materials.clear(a, b), _reference_material_clear(materials, a, b))
 
 
-@pytest.mark.parametrize("name", sorted(WORLDS))
+@pytest.mark.parametrize("name", sorted(MATERIAL_WORLDS))
 def test_material_chords_are_the_numpy_clipping(name):
-    world, materials = WORLDS[name], MATERIALS[name]
+    world, materials = MATERIAL_WORLDS[name], MATERIALS[name]
     rng = np.random.default_rng(8)
     pts = _awkward_points(world, rng, 2000)
     corners = np.concatenate([materials.corners, world.edge_a])
@@ -337,10 +359,10 @@ def test_material_chords_are_the_numpy_clipping(name):
     _assert_same_chords(materials, a, b)
 
 
-@pytest.mark.parametrize("name", sorted(WORLDS))
+@pytest.mark.parametrize("name", sorted(MATERIAL_WORLDS))
 def test_corner_reach_is_the_numpy_visibility(name):
     """Each point's straight distance to the corners it sees, and onward through each corner."""
-    world, materials = WORLDS[name], MATERIALS[name]
+    world, materials = MATERIAL_WORLDS[name], MATERIALS[name]
     v = materials.corners
     pts = _awkward_points(world, np.random.default_rng(9), 150)[:400]
     reach, onward = materials._reach(pts)
@@ -352,6 +374,22 @@ def test_corner_reach_is_the_numpy_visibility(name):
     assert onward.tobytes() == want_onward.tobytes()
 
 
+def test_corner_reach_cache_keeps_the_latest_points(monkeypatch):
+    """A ring of REACH_CACHE_POINTS slots: repeats and evicted points give the same rows."""
+    monkeypatch.setattr(uwb_model, "REACH_CACHE_POINTS", 7)
+    world = WORLDS["odd"]
+    pts = _awkward_points(world, np.random.default_rng(10), 40)[:40]
+    want_reach, want_onward = _material_map(world)._reach(pts)
+    materials = _material_map(world)
+    rng = np.random.default_rng(11)
+    for size in [1, 3, 7, 8, 20, 2, 40, 5, 0, 9]:
+        pick = rng.integers(0, len(pts), size)  # with repeats
+        reach, onward = materials._reach(pts[pick])
+        assert reach.tobytes() == want_reach[pick].tobytes()
+        assert onward.tobytes() == want_onward[pick].tobytes()
+        assert len(materials._reach_slot) <= 7 and len(materials._reach_rows) <= 7
+
+
 material_ends = st.one_of(
     st.tuples(st.floats(-1, 31), st.floats(-1, 25)),
     st.tuples(st.sampled_from([0.0, 4.0, 6.0, 10.0, 14.0, 18.0, 30.0]), st.floats(-1, 25)),
@@ -359,11 +397,12 @@ material_ends = st.one_of(
 )
 
 
-@settings(max_examples=400, deadline=None)
+@pytest.mark.parametrize("name", ["odd", "lshape"])
+@settings(max_examples=300, deadline=None)
 @given(p=material_ends, q=material_ends, f=st.floats(0, 1), nudge=st.sampled_from([0.0, 1e-13]))
-def test_material_chords_agree_with_numpy_on_awkward_segments(p, q, f, nudge):
+def test_material_chords_agree_with_numpy_on_awkward_segments(name, p, q, f, nudge):
     """Free segments, from a vertex, from a point on a wall, along a wall, a few ulps long."""
-    world, materials = WORLDS["odd"], MATERIALS["odd"]
+    world, materials = MATERIAL_WORLDS[name], MATERIALS[name]
     e = int(f * (len(world.edge_a) - 1))
     on = world.edge_a[e] + f * (world.edge_b[e] - world.edge_a[e])
     a = np.array([p, world.edge_a[e], on, on, world.edge_a[e], p])
@@ -372,10 +411,10 @@ def test_material_chords_agree_with_numpy_on_awkward_segments(p, q, f, nudge):
     _assert_same_chords(materials, a, b)
 
 
-@pytest.mark.parametrize("name", ["odd", "paper"])
+@pytest.mark.parametrize("name", ["odd", "paper", "lshape"])
 def test_material_clear_decides_chords_at_the_limit_as_numpy_sums_them(name):
     """Segments that end CHORD_EPS_M (give or take an ulp or two) past a wall."""
-    world, materials = WORLDS[name], MATERIALS[name]
+    world, materials = MATERIAL_WORLDS[name], MATERIALS[name]
     mid = 0.5 * (world.edge_a + world.edge_b)
     edge = world.edge_b - world.edge_a
     keep = np.hypot(*edge.T) > 1e-3
