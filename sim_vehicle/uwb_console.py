@@ -49,7 +49,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from uwb_driver.frame import NodeFrame, Pose, RangeNode, Role
-from uwb_driver.protocols.nlink import encode_nodeframe2, encode_nodeframe3
+from uwb_driver.protocols.nlink import encode_nodeframe2_batch, encode_nodeframe3_batch
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,26 @@ class RangeModel(Protocol):
 
 
 # ----- sans-IO core ---------------------------------------------------------------------------
+class _Reports(NamedTuple):
+    """The reports due at one step, as arrays: D reporting nodes (ascending id), their ranges
+    flat, frame after frame (``counts`` per frame), each naming its neighbour by its row in
+    the step's ``ids``/``roles``/``codes`` (every node, ascending id)."""
+
+    time_ms: int
+    ids: list[int]
+    roles: list[Role | int]
+    codes: np.ndarray  # (N,) role codes
+    due: np.ndarray  # (D,) rows of the reporting nodes
+    pos: np.ndarray  # (D, 3)
+    vel: np.ndarray  # (D, 3): from successive positions (NodeFrame2), 0 for tags
+    tag: np.ndarray  # (D,) bool: a tag (NodeFrame3)
+    counts: np.ndarray  # (D,) ranges per frame
+    neighbour: np.ndarray  # (R,) rows of the ranged nodes
+    dis_m: np.ndarray  # (R,)
+    fp_rssi_dbm: np.ndarray  # (R,)
+    rx_rssi_dbm: np.ndarray  # (R,)
+
+
 class ConsoleEngine:
     """The bytes a LinkTrack console emits, as a function of simulated time.
 
@@ -91,6 +111,9 @@ class ConsoleEngine:
     phases spread by id so reports do not bunch on one tick. :meth:`step` emits every report
     due at or before ``t`` (at most one per node: a late caller skips, as a module would not
     queue them) and measures all of that step's links in one vectorised model call.
+
+    Per-node state (next report time, last reported position) is kept in arrays by id, and
+    the reports are built as arrays and written by the batch encoders: no object per range.
     """
 
     def __init__(
@@ -112,8 +135,12 @@ class ConsoleEngine:
         self.tag_rate_hz = tag_rate_hz
         self.base_rate_hz = base_rate_hz
         self.rng = np.random.default_rng(seed)
-        self._due: dict[int, float] = {}
-        self._last_pos: dict[int, tuple[float, np.ndarray]] = {}
+        # Every id seen so far (ascending) and, row by row: when it next reports (NaN: never
+        # seen, so it gets its phase), when it last sent a NodeFrame2 (NaN: never) and where.
+        self._known = np.zeros(0, dtype=np.int64)
+        self._next_due = np.zeros(0)
+        self._last_t = np.zeros(0)
+        self._last_pos = np.zeros((0, 3))
 
     @property
     def tick_s(self) -> float:
@@ -123,8 +150,26 @@ class ConsoleEngine:
     def period_s(self, role: Role | int) -> float:
         return 1.0 / (self.tag_rate_hz if role == Role.TAG else self.base_rate_hz)
 
-    def frames(self, t: float) -> list[NodeFrame]:
-        """The reports due at simulated time ``t`` (s), as frames."""
+    def _rows(self, ids: np.ndarray) -> np.ndarray:
+        """Rows of ``ids`` (ascending) in the per-node state, adding the ones not seen yet."""
+        known = self._known
+        row = np.searchsorted(known, ids)
+        found = row < len(known)
+        found[found] = known[row[found]] == ids[found]
+        if not found.all():
+            table = np.union1d(known, ids)
+            old = np.searchsorted(table, known)
+            for name, fill in (("_next_due", np.nan), ("_last_t", np.nan), ("_last_pos", 0.0)):
+                values = getattr(self, name)
+                grown = np.full((len(table), *values.shape[1:]), fill)
+                grown[old] = values
+                setattr(self, name, grown)
+            self._known = table
+            row = np.searchsorted(table, ids)
+        return row
+
+    def _reports(self, t: float) -> _Reports | None:
+        """Which nodes report at ``t`` and what they measure (None if nobody is due)."""
         states = self.nodes(t)
         ids = sorted(states)
         pos = np.array([states[n].position_m for n in ids], dtype=float)
@@ -132,72 +177,116 @@ class ConsoleEngine:
             raise ValueError(
                 f"UWB console: node positions must be finite (x, y, z) in m, got {pos.tolist()}"
             )
-        due = []
-        for nid in ids:
-            period = self.period_s(states[nid].role)
-            next_due = self._due.get(nid)
-            if next_due is None:  # first sight: golden-ratio phase, so nodes interleave
-                next_due = t + (nid * 0.6180339887 % 1.0) * period
-            if next_due <= t + 1e-9:
-                due.append(nid)
-                next_due = max(next_due + period, t + 1e-9)
-            self._due[nid] = next_due
-        if not due:
-            return []
-        index = {n: k for k, n in enumerate(ids)}
-        pairs = [(index[a], k) for a in due for k in range(len(ids)) if k != index[a]]
-        if pairs:
-            ia, ib = np.array(pairs).T
+        roles = [states[n].role for n in ids]
+        codes = np.array(roles, dtype=np.int64)
+        is_tag = codes == Role.TAG
+        period = np.where(is_tag, 1.0 / self.tag_rate_hz, 1.0 / self.base_rate_hz)
+        id_array = np.array(ids, dtype=np.int64)
+        row = self._rows(id_array)
+        next_due = self._next_due[row]
+        first = np.isnan(next_due)  # first sight: golden-ratio phase, so nodes interleave
+        next_due[first] = t + (id_array[first] * 0.6180339887 % 1.0) * period[first]
+        due_now = next_due <= t + 1e-9
+        next_due[due_now] = np.maximum(next_due[due_now] + period[due_now], t + 1e-9)
+        self._next_due[row] = next_due
+        due = np.flatnonzero(due_now)
+        if not due.size:
+            return None
+
+        # Every due node ranges every other node, in id order: one model call for the step.
+        others = np.arange(len(ids) - 1)
+        ib = (others[None, :] + (others[None, :] >= due[:, None])).reshape(-1)
+        if ib.size:
+            ia = np.repeat(due, len(others))
             m = self.model.measure(self.world, pos[ia], pos[ib], self.rng)
             dis, fp, rx = (
-                np.asarray(v, dtype=float) for v in (m.dis_m, m.fp_rssi_dbm, m.rx_rssi_dbm)
+                np.asarray(v, dtype=float).reshape(-1)
+                for v in (m.dis_m, m.fp_rssi_dbm, m.rx_rssi_dbm)
             )
+        else:
+            dis = fp = rx = np.zeros(0)
+        kept = np.isfinite(dis)  # NaN: out of range or lost, left out of the frame
+        counts = kept.reshape(len(due), len(others)).sum(axis=1)
+
+        # NodeFrame2 velocity from the position at this node's previous NodeFrame2.
+        tag = is_tag[due]
+        vel = np.zeros((len(due), 3))
+        base = np.flatnonzero(~tag)
+        state = row[due[base]]
+        last_t = self._last_t[state]
+        here = pos[due[base]]
+        moved = t > last_t  # False where never sent (NaN)
+        if moved.any():
+            dt = t - last_t[moved]
+            vel[base[moved]] = (here[moved] - self._last_pos[state[moved]]) / dt[:, None]
+        self._last_t[state] = t
+        self._last_pos[state] = here
+        return _Reports(
+            round(t * 1000.0), ids, roles, codes, due, pos[due], vel, tag, counts, ib[kept],
+            dis[kept], fp[kept], rx[kept],
+        )  # fmt: skip
+
+    def frames(self, t: float) -> list[NodeFrame]:
+        """The reports due at simulated time ``t`` (s), as frames."""
+        r = self._reports(t)
+        if r is None:
+            return []
+        time_ms = r.time_ms
+        neighbour = r.neighbour.tolist()
+        dis, fp, rx = r.dis_m.tolist(), r.fp_rssi_dbm.tolist(), r.rx_rssi_dbm.tolist()
+        ids, roles = r.ids, r.roles
         out = []
-        cursor = 0
-        time_ms = round(t * 1000.0)
-        for a in due:
-            ka = index[a]
-            ranges = []
-            for kb in range(len(ids)):
-                if kb == ka:
-                    continue
-                if math.isfinite(dis[cursor]):
-                    b = ids[kb]
-                    ranges.append(
-                        RangeNode(b, states[b].role, float(dis[cursor]), float(fp[cursor]),
-                                  float(rx[cursor]), time_ms)
-                    )  # fmt: skip
-                cursor += 1
-            out.append(self._frame(t, time_ms, a, states[a], pos[ka], tuple(ranges)))
+        end = 0
+        for f, (k, count) in enumerate(zip(r.due.tolist(), r.counts.tolist(), strict=True)):
+            start, end = end, end + count
+            ranges = tuple(
+                RangeNode(ids[b], roles[b], dis[j], fp[j], rx[j], time_ms)
+                for j, b in enumerate(neighbour[start:end], start)
+            )
+            if r.tag[f]:
+                out.append(
+                    NodeFrame("nlink", "nodeframe3", roles[k], ids[k], ranges, time_ms, time_ms,
+                              MODULE_VOLTAGE_V)
+                )  # fmt: skip
+                continue
+            pose = Pose(
+                tuple(r.pos[f].tolist()), (0.0, 0.0, 0.0), tuple(r.vel[f].tolist()),
+                (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), _GRAVITY,
+            )  # fmt: skip
+            out.append(
+                NodeFrame("nlink", "nodeframe2", roles[k], ids[k], ranges, time_ms, time_ms,
+                          MODULE_VOLTAGE_V, pose)
+            )  # fmt: skip
         return out
 
-    def _frame(
-        self, t: float, time_ms: int, nid: int, state: NodeState, pos: np.ndarray,
-        ranges: tuple[RangeNode, ...],
-    ) -> NodeFrame:  # fmt: skip
-        if state.role == Role.TAG:
-            return NodeFrame(
-                "nlink", "nodeframe3", state.role, nid, ranges, time_ms, time_ms, MODULE_VOLTAGE_V
-            )
-        last = self._last_pos.get(nid)
-        self._last_pos[nid] = (t, pos.copy())
-        vel = (0.0, 0.0, 0.0)
-        if last is not None and t > last[0]:
-            vel = tuple(float(v) for v in (pos - last[1]) / (t - last[0]))
-        pose = Pose(
-            tuple(float(v) for v in pos), (0.0, 0.0, 0.0), vel, (0.0, 0.0, 0.0),
-            (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), _GRAVITY,
-        )  # fmt: skip
-        return NodeFrame(
-            "nlink", "nodeframe2", state.role, nid, ranges, time_ms, time_ms, MODULE_VOLTAGE_V, pose
-        )
-
     def step(self, t: float) -> bytes:
-        """NLink bytes of every report due at simulated time ``t`` (s)."""
-        return b"".join(
-            encode_nodeframe3(f) if f.kind == "nodeframe3" else encode_nodeframe2(f)
-            for f in self.frames(t)
-        )
+        """NLink bytes of every report due at simulated time ``t`` (s), in id order."""
+        r = self._reports(t)
+        if r is None:
+            return b""
+        frame_ids = np.asarray(r.ids, dtype=np.int64)
+        codes = r.codes
+        of_range = np.repeat(r.tag, r.counts)  # each range: in a tag's frame?
+        out = [b""] * len(r.due)
+        for tags, encode in ((True, encode_nodeframe3_batch), (False, encode_nodeframe2_batch)):
+            frames = np.flatnonzero(r.tag == tags)
+            if not frames.size:
+                continue
+            sel = of_range == tags
+            nb = r.neighbour[sel]
+            rows = r.due[frames]
+            args = (r.counts[frames], codes[rows], frame_ids[rows], r.time_ms)
+            ranges = (codes[nb], frame_ids[nb], r.dis_m[sel], r.fp_rssi_dbm[sel],
+                      r.rx_rssi_dbm[sel])  # fmt: skip
+            common = {"local_time_ms": r.time_ms, "voltage_v": MODULE_VOLTAGE_V}
+            if tags:
+                data = encode(*args, *ranges, **common)
+            else:
+                data = encode(*args, r.pos[frames], *ranges, velocity_m_s=r.vel[frames],
+                              acc_m_s2=_GRAVITY, **common)  # fmt: skip
+            for f, d in zip(frames.tolist(), data, strict=True):
+                out[f] = d
+        return b"".join(out)
 
 
 # ----- serving edge ---------------------------------------------------------------------------
