@@ -146,3 +146,51 @@ def test_standalone_console_serves_a_scenario(tmp_path) -> None:
     finally:
         proc.terminate()
         assert proc.wait(timeout=20) == 0
+
+
+def test_step_bytes_are_the_frames_encoded_one_by_one(small_world) -> None:
+    """step(t) (arrays, batch encoders) writes exactly the scalar encoders' bytes of frames(t),
+    for the same seed: with dropouts, nodes that leave and come back, a late joiner and a node
+    that changes role, moving nodes (NodeFrame2 velocities) and ticks that fall between reports."""
+    from uwb_driver.protocols.nlink import encode_nodeframe2, encode_nodeframe3
+
+    rng = np.random.default_rng(4)
+    start = rng.uniform(1.0, 19.0, (12, 2))
+    start = start[small_world.is_free(start)]
+
+    def nodes(t: float) -> dict[int, NodeState]:
+        k = round(t * 40)
+        out = {}
+        for i, (x, y) in enumerate(start):
+            nid = 3 * i + 1
+            if (nid == 4 and 10 < k < 30) or (nid == 7 and k < 25):
+                continue  # 4 leaves and comes back, 7 joins late
+            role = Role.TAG if i < 2 or (nid == 10 and k > 40) else Role.ANCHOR if i < 6 else 0
+            out[nid] = NodeState(role, (x + 0.01 * k * (i % 3), y, 1.0 + 0.1 * i))
+        return out
+
+    engines = [
+        ConsoleEngine(small_world, nodes, error_model(dropout_probability=0.2), seed=9,
+                      tag_rate_hz=25.0, base_rate_hz=4.0)
+        for _ in range(2)
+    ]  # fmt: skip
+    sent, last, moving = 0, {}, 0
+    for k in range(80):
+        t = k * 0.025
+        frames = engines[0].frames(t)
+        expected = b"".join(
+            encode_nodeframe3(f) if f.kind == "nodeframe3" else encode_nodeframe2(f) for f in frames
+        )
+        assert engines[1].step(t) == expected, t
+        sent += len(frames)
+        for f in frames:  # velocity: from the position in the node's previous NodeFrame2
+            if f.kind != "nodeframe2":
+                continue
+            here = np.array(f.pose.position_m)
+            vel = (0.0, 0.0, 0.0)
+            if f.id in last:
+                vel = tuple(((here - last[f.id][1]) / (t - last[f.id][0])).tolist())
+            assert f.pose.velocity_m_s == vel
+            moving += any(vel)
+            last[f.id] = (t, here)
+    assert sent > 100 and moving > 10
