@@ -470,7 +470,7 @@ def _sum_per_link(values: np.ndarray, link: np.ndarray, links: int) -> np.ndarra
     """(T, links): the entries (T, E) summed per link; ``link`` (E,) is sorted ascending."""
     out = np.zeros((values.shape[0], links))
     if link.size:
-        first = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])
+        first = np.flatnonzero(np.concatenate(([True], link[1:] != link[:-1])))
         out[:, link[first]] = np.add.reduceat(values, first, axis=1)
     return out
 
