@@ -92,6 +92,7 @@ class _Reports(NamedTuple):
     time_ms: int
     ids: list[int]
     roles: list[Role | int]
+    id_array: np.ndarray  # (N,) ids
     codes: np.ndarray  # (N,) role codes
     due: np.ndarray  # (D,) rows of the reporting nodes
     pos: np.ndarray  # (D, 3)
@@ -222,8 +223,8 @@ class ConsoleEngine:
         self._last_t[state] = t
         self._last_pos[state] = here
         return _Reports(
-            round(t * 1000.0), ids, roles, codes, due, pos[due], vel, tag, counts, ib[kept],
-            dis[kept], fp[kept], rx[kept],
+            round(t * 1000.0), ids, roles, id_array, codes, due, pos[due], vel, tag, counts,
+            ib[kept], dis[kept], fp[kept], rx[kept],
         )  # fmt: skip
 
     def frames(self, t: float) -> list[NodeFrame]:
@@ -264,8 +265,7 @@ class ConsoleEngine:
         r = self._reports(t)
         if r is None:
             return b""
-        frame_ids = np.asarray(r.ids, dtype=np.int64)
-        codes = r.codes
+        frame_ids, codes = r.id_array, r.codes
         of_range = np.repeat(r.tag, r.counts)  # each range: in a tag's frame?
         out = [b""] * len(r.due)
         for tags, encode in ((True, encode_nodeframe3_batch), (False, encode_nodeframe2_batch)):

@@ -232,3 +232,15 @@ def test_float32_fields_overflowing_are_refused() -> None:
     with pytest.raises(EncodeError, match=r"frames\[0\]\.pose\.gyro_rad_s = 1e\+39"):
         encode_nodeframe2_batch([0], 0, 1, 0, (0.0, 0.0, 0.0), [], [], [], [], [],
                                 gyro_rad_s=(0.0, 1e39, 0.0))  # fmt: skip
+
+
+def test_a_bad_value_given_once_for_every_frame_is_named_at_the_first_frame() -> None:
+    args = ([0, 0], 1, [3, 4], 100, (1.0, 2.0, 3.0), [], [], [], [], [])
+    with pytest.raises(EncodeError, match=r"frames\[0\]\.pose\.precision_m = 3\.0 is outside"):
+        encode_nodeframe2_batch(*args, precision_m=(0.0, 3.0, 0.0))
+    with pytest.raises(EncodeError, match=r"frames\[0\]\.voltage_v is nan"):
+        encode_nodeframe2_batch(*args, voltage_v=math.nan)
+    with pytest.raises(EncodeError, match=r"frames\[1\]\.pose\.position_m = -9000\.0"):
+        encode_nodeframe2_batch(*args[:4], [(1.0, 2.0, 3.0), (0.0, -9000.0, 0.0)], *args[5:])
+    with pytest.raises(EncodeError, match=r"frames\[1\]\.nodes\[0\]\.rx_rssi_dbm is nan"):
+        encode_nodeframe3_batch([1, 1], 2, 7, 0, 1, [3, 4], [1.0, 2.0], -80.0, [-80.0, math.nan])
