@@ -348,11 +348,10 @@ class MaterialMap:
         if not len(self.corners):
             out[blocked] = np.inf
             return out
-        ua, ia = _unique_points(a[blocked])
-        ub, ib = _unique_points(b[blocked])
-        from_a, _ = self._reach(ua)
-        _, via = self._reach(ub)  # via[u, i] = min_j G_ij + |v_j − b_u|
-        out[blocked] = kernels.shortest_detours(from_a, ia, via, ib)
+        ends, index = _unique_points(np.concatenate([a[blocked], b[blocked]]))
+        reach, via = self._reach(ends)  # via[u, i] = min_j G_ij + |v_j − end_u|
+        ia, ib = index[: blocked.size], index[blocked.size :]
+        out[blocked] = kernels.shortest_detours(reach, ia, via, ib)
         return out
 
     def fractions(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
