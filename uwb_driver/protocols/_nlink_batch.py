@@ -69,104 +69,109 @@ class _Batch:
         self.counts = counts
         self.frames = len(counts)
         self.ranges = int(counts.sum())
-        self._frame_of = np.repeat(np.arange(self.frames), counts)
-        self._first = np.cumsum(counts) - counts
+        self.first = np.cumsum(counts) - counts  # each frame's first range
 
     def name(self, field: str, per_range: bool, row: int) -> str:
         if per_range:
-            f = int(self._frame_of[row])
-            return f"frames[{f}].nodes[{row - int(self._first[f])}].{field}"
+            f = int(np.searchsorted(self.first + self.counts, row, side="right"))
+            return f"frames[{f}].nodes[{row - int(self.first[f])}].{field}"
         return f"frames[{row}].{field}"
 
-    def rows(self, per_range: bool) -> int:
-        return self.ranges if per_range else self.frames
+    def fail(
+        self, field: str, per_range: bool, values: np.ndarray, bad: np.ndarray, message: str,
+        width: int = 0,
+    ) -> EncodeError:  # fmt: skip
+        """The error for the first flagged entry. Values and flags may be given once for every
+        frame (a scalar or one row): they are broadcast to the field's (rows, width) here."""
+        rows = self.ranges if per_range else self.frames
+        values = np.broadcast_to(values, (rows, width) if width else (rows,))
+        bad = np.broadcast_to(bad, values.shape)
+        flat = int(np.argmax(bad.reshape(-1)))
+        row = flat // max(1, bad.size // rows)
+        value = values.reshape(-1)[flat]
+        kind = values.dtype.kind
+        value = float(value) if kind == "f" else int(value) if kind in "iub" else value
+        name = self.name(field, per_range, row)
+        return EncodeError(message.format(name=name, value=value))
 
 
-def _first_bad(values: np.ndarray, bad: np.ndarray) -> tuple[int, float]:
-    """Row and value of the first flagged entry of an (rows, ...) array."""
-    flat = int(np.argmax(bad.reshape(-1)))
-    return flat // max(1, bad.size // len(bad)), float(values.reshape(-1)[flat])
-
-
-def _floats(values: object, batch: _Batch, per_range: bool, width: int = 0) -> np.ndarray:
-    shape = (batch.rows(per_range), width) if width else (batch.rows(per_range),)
-    return np.broadcast_to(np.asarray(values, dtype=float), shape)
-
-
+# Checks and conversions, each on the values as given (one for every frame, or one per row):
+# a value given once is checked once, and numpy broadcasts it as it is stored.
 def _q_many(
-    values: np.ndarray, scale: float, lo: int, hi: int, field: str, batch: _Batch,
-    per_range: bool = False,
+    values: object, scale: float, lo: int, hi: int, field: str, batch: _Batch,
+    per_range: bool = False, width: int = 0,
 ) -> np.ndarray:  # fmt: skip
-    """:func:`_q` of every entry, as int64 wire units."""
-    finite = np.isfinite(values)
-    raw = np.rint(np.where(finite, values, 0.0) * scale)
-    bad = ~finite | (raw < lo) | (raw > hi)
-    if bad.any():
-        row, value = _first_bad(values, bad)
-        name = batch.name(field, per_range, row)
-        if not math.isfinite(value):
-            raise EncodeError(f"NLink field {name} is {value}, which the wire format cannot carry")
-        raise EncodeError(
-            f"NLink field {name} = {value} is outside [{lo / scale:g}, {hi / scale:g}]"
-        )
-    return raw.astype(np.int64)
+    """:func:`_q` of every entry: wire units (as floats holding integers)."""
+    values = np.asarray(values, dtype=float)
+    raw = np.rint(values * scale)
+    ok = (raw >= lo) & (raw <= hi)  # False for NaN and ±inf too
+    if not ok.all():
+        bad = np.broadcast_to(~ok, raw.shape)
+        first = np.broadcast_to(values, raw.shape)[bad].reshape(-1)[0]
+        if not math.isfinite(first):
+            message = "NLink field {name} is {value}, which the wire format cannot carry"
+        else:
+            message = (
+                f"NLink field {{name}} = {{value}} is outside [{lo / scale:g}, {hi / scale:g}]"
+            )
+        raise batch.fail(field, per_range, values, bad, message, width)
+    return raw
 
 
 def _i24_many(
-    values: np.ndarray, scale: float, field: str, batch: _Batch, per_range: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    raw = _q_many(values, scale, -(1 << 23), (1 << 23) - 1, field, batch, per_range)
+    values: object, scale: float, field: str, batch: _Batch, per_range: bool = False,
+    width: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    raw = _q_many(values, scale, -(1 << 23), (1 << 23) - 1, field, batch, per_range, width)
+    raw = raw.astype(np.int64)
     return raw & 0xFFFF, raw >> 16
 
 
-def _rssi_many(dbm: np.ndarray, field: str, batch: _Batch) -> np.ndarray:
+def _rssi_many(dbm: object, field: str, batch: _Batch) -> np.ndarray:
     """:func:`_rssi` of every range: the byte −2·dBm, rounded and clamped to 0…255."""
+    dbm = np.asarray(dbm, dtype=float)
     finite = np.isfinite(dbm)
     if not finite.all():
-        row, value = _first_bad(dbm, ~finite)
-        raise EncodeError(
-            f"NLink field {batch.name(field, True, row)} is {value}, "
-            "which the wire format cannot carry"
-        )
+        message = "NLink field {name} is {value}, which the wire format cannot carry"
+        raise batch.fail(field, True, dbm, ~finite, message)
     return np.clip(np.rint(dbm * _RSSI), 0, 255)
 
 
 def _codes(values: object, field: str, batch: _Batch, per_range: bool = False) -> np.ndarray:
     """Role and id codes: integers 0…255 (what the scalar encoders' struct "B" takes)."""
-    arr = np.broadcast_to(np.asarray(values), (batch.rows(per_range),))
+    arr = np.asarray(values)
+    if not arr.size:
+        return arr.astype(np.int64)
     if arr.dtype.kind not in "iu":
-        if not arr.size:
-            return arr.astype(np.int64)
-        raise EncodeError(f"NLink field {batch.name(field, per_range, 0)} must be integer codes")
-    bad = (arr < 0) | (arr > 255)
-    if bad.any():
-        row = int(np.argmax(bad))
-        name = batch.name(field, per_range, row)
-        raise EncodeError(f"NLink field {name} = {int(arr[row])} is outside [0, 255]")
+        message = "NLink field {name} = {value} is not an integer code"
+        raise batch.fail(field, per_range, arr, np.ones(arr.shape, bool), message)
+    if arr.min() < 0 or arr.max() > 255:
+        message = "NLink field {name} = {value} is outside [0, 255]"
+        raise batch.fail(field, per_range, arr, (arr < 0) | (arr > 255), message)
     return arr
 
 
 def _u32_many(values: object, field: str, batch: _Batch, per_range: bool = False) -> np.ndarray:
     """:func:`_u32` of every entry: integer ms, wrapped at 2³²."""
-    arr = np.broadcast_to(np.asarray(values), (batch.rows(per_range),))
+    arr = np.asarray(values)
+    if not arr.size:
+        return arr.astype(np.int64)
     if arr.dtype.kind not in "iu":
-        if not arr.size:
-            return arr.astype(np.int64)
-        raise EncodeError(f"NLink field {batch.name(field, per_range, 0)} must be integer ms")
+        message = "NLink field {name} = {value} is not integer ms"
+        raise batch.fail(field, per_range, arr, np.ones(arr.shape, bool), message)
     return arr.astype(np.int64) % (1 << 32)
 
 
-def _float32_many(values: np.ndarray, field: str, batch: _Batch) -> np.ndarray:
+def _float32_many(values: object, field: str, batch: _Batch, width: int) -> np.ndarray:
     """float32 of every entry, rounded as struct "f" rounds; a finite value too large for a
     float32 is refused (where struct raises OverflowError)."""
+    values = np.asarray(values, dtype=float)
     with np.errstate(over="ignore"):
         out = values.astype(np.float32)
     bad = np.isinf(out) & np.isfinite(values)
     if bad.any():
-        row, value = _first_bad(values, bad)
-        raise EncodeError(
-            f"NLink field {batch.name(field, False, row)} = {value} overflows float32"
-        )
+        message = "NLink field {name} = {value} overflows float32"
+        raise batch.fail(field, False, values, bad, message, width)
     return out
 
 
@@ -189,35 +194,31 @@ def _ranges(
     nodes = np.zeros(batch.ranges, dtype=dtype)
     nodes["role"] = _codes(node_role, "role", batch, True)
     nodes["id"] = _codes(node_id, "id", batch, True)
-    dis = _floats(dis_m, batch, True)
-    nodes["dis"]["lo"], nodes["dis"]["hi"] = _i24_many(dis, _MM, "dis_m", batch, True)
-    for key, values, field in (
-        ("fp_rssi", fp_rssi_dbm, "fp_rssi_dbm"),
-        ("rx_rssi", rx_rssi_dbm, "rx_rssi_dbm"),
-    ):
-        nodes[key] = _rssi_many(_floats(values, batch, True), field, batch)
+    dis = nodes["dis"]
+    dis["lo"], dis["hi"] = _i24_many(dis_m, _MM, "dis_m", batch, True)
+    nodes["fp_rssi"] = _rssi_many(fp_rssi_dbm, "fp_rssi_dbm", batch)
+    nodes["rx_rssi"] = _rssi_many(rx_rssi_dbm, "rx_rssi_dbm", batch)
     return nodes
 
 
 def _lay_out(mark: int, head: np.ndarray, nodes: np.ndarray, batch: _Batch) -> list[bytes]:
-    """The frames' bytes: prefix, head, node records, checksum (the sum of the bytes before)."""
-    if not batch.frames:
-        return []
+    """The frames' bytes: head (with the prefix), node records, checksum (the sum, mod 256,
+    of every byte before it)."""
     counts = batch.counts
     hs, ns = head.dtype.itemsize, nodes.dtype.itemsize
-    sizes = hs + ns * counts + 1
-    ends = np.cumsum(sizes)
-    starts = ends - sizes
-    head["header"], head["mark"], head["length"], head["count"] = HEADER, mark, sizes, counts
-    buf = np.zeros(int(ends[-1]), dtype=np.uint8)
-    buf[starts[:, None] + np.arange(hs)] = head.view(np.uint8).reshape(-1, hs)
-    if batch.ranges:
-        at = np.repeat(starts + hs - ns * (np.cumsum(counts) - counts), counts)
-        at += ns * np.arange(batch.ranges)
-        buf[at[:, None] + np.arange(ns)] = nodes.view(np.uint8).reshape(-1, ns)
-    buf[ends - 1] = np.add.reduceat(buf, starts, dtype=np.uint64) & 0xFF  # last byte still 0
-    data = buf.tobytes()
-    return [data[s:e] for s, e in zip(starts.tolist(), ends.tolist(), strict=True)]
+    head["header"], head["mark"], head["count"] = HEADER, mark, counts
+    head["length"] = hs + ns * counts + 1
+    head_sum = head.view(np.uint8).reshape(-1, hs).sum(axis=1, dtype=np.int64)
+    node_sum = np.zeros(batch.ranges + 1, dtype=np.int64)
+    np.cumsum(nodes.view(np.uint8).reshape(-1, ns).sum(axis=1, dtype=np.int64), out=node_sum[1:])
+    ends = (batch.first + counts).tolist()
+    firsts = batch.first.tolist()
+    checksum = ((head_sum + node_sum[ends] - node_sum[firsts]) & 0xFF).tolist()
+    head_bytes, node_bytes = head.tobytes(), nodes.tobytes()
+    return [
+        b"".join((head_bytes[f * hs : (f + 1) * hs], node_bytes[a * ns : e * ns], bytes((c,))))
+        for f, (a, e, c) in enumerate(zip(firsts, ends, checksum, strict=True))
+    ]
 
 
 def encode_nodeframe3_batch(
@@ -237,12 +238,14 @@ def encode_nodeframe3_batch(
     :class:`EncodeError` too (the scalar encoder's ``struct`` raises ``struct.error``).
     """
     batch = _batch(counts)
+    if not batch.frames:
+        return []
     head = np.zeros(batch.frames, dtype=HEAD3_DTYPE)
     head["role"] = _codes(role, "role", batch)
     head["id"] = _codes(id, "id", batch)
     head["local_time"] = _u32_many(local_time_ms, "local_time_ms", batch)
     head["system_time"] = _u32_many(system_time_ms, "system_time_ms", batch)
-    head["voltage"] = _q_many(_floats(voltage_v, batch, False), _MM, 0, 0xFFFF, "voltage_v", batch)
+    head["voltage"] = _q_many(voltage_v, _MM, 0, 0xFFFF, "voltage_v", batch)
     nodes = _ranges(NODE3_DTYPE, batch, node_role, node_id, dis_m, fp_rssi_dbm, rx_rssi_dbm)
     return _lay_out(MARK_NODEFRAME3, head, nodes, batch)
 
@@ -266,32 +269,29 @@ def encode_nodeframe2_batch(
     encoder's ``struct`` raises OverflowError).
     """
     batch = _batch(counts)
+    if not batch.frames:
+        return []
     head = np.zeros(batch.frames, dtype=HEAD2_DTYPE)
     head["role"] = _codes(role, "role", batch)
     head["id"] = _codes(id, "id", batch)
     system = _u32_many(system_time_ms, "system_time_ms", batch)
     head["system_time"] = system
     head["local_time"] = _u32_many(local_time_ms, "local_time_ms", batch)
-    eop = _floats(precision_m, batch, False, 3)
-    head["eop"] = _q_many(eop, _CM, 0, 255, "pose.precision_m", batch)
+    head["eop"] = _q_many(precision_m, _CM, 0, 255, "pose.precision_m", batch, width=3)
     for key, values, scale, field in (
         ("pos", position_m, _MM, "pose.position_m"),
         ("vel", velocity_m_s, _VEL, "pose.velocity_m_s"),
     ):
-        lo, hi = _i24_many(_floats(values, batch, False, 3), scale, field, batch)
-        head[key]["lo"], head[key]["hi"] = lo, hi
-    for key, values, width, field in (
-        ("gyro", gyro_rad_s, 3, "pose.gyro_rad_s"),
-        ("acc", acc_m_s2, 3, "pose.acc_m_s2"),
-        ("quaternion", quaternion, 4, "pose.quaternion"),
-    ):
-        head[key] = _float32_many(_floats(values, batch, False, width), field, batch)
-    angle = _floats(angle_rad, batch, False, 3)
-    head["angle"] = _q_many(angle, _CENTIDEG, -32768, 32767, "pose.angle_rad", batch)
-    head["voltage"] = _q_many(_floats(voltage_v, batch, False), _MM, 0, 0xFFFF, "voltage_v", batch)
+        part = head[key]
+        part["lo"], part["hi"] = _i24_many(values, scale, field, batch, width=3)
+    head["gyro"] = _float32_many(gyro_rad_s, "pose.gyro_rad_s", batch, 3)
+    head["acc"] = _float32_many(acc_m_s2, "pose.acc_m_s2", batch, 3)
+    head["quaternion"] = _float32_many(quaternion, "pose.quaternion", batch, 4)
+    head["angle"] = _q_many(angle_rad, _CENTIDEG, -32768, 32767, "pose.angle_rad", batch, width=3)
+    head["voltage"] = _q_many(voltage_v, _MM, 0, 0xFFFF, "voltage_v", batch)
     nodes = _ranges(NODE2_DTYPE, batch, node_role, node_id, dis_m, fp_rssi_dbm, rx_rssi_dbm)
     if node_system_time_ms is None:
-        nodes["system_time"] = np.repeat(system, batch.counts)
+        nodes["system_time"] = np.repeat(np.broadcast_to(system, (batch.frames,)), batch.counts)
     else:
         nodes["system_time"] = _u32_many(node_system_time_ms, "system_time_ms", batch, True)
     return _lay_out(MARK_NODEFRAME2, head, nodes, batch)
