@@ -99,7 +99,6 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
@@ -108,12 +107,15 @@ import shapely
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
+from . import kernels
+
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 NLOS_HINT_DB = 6.0  # rx − fp above this suggests NLOS (Decawave APS006 Part 3)
 NLOS_MIN_GAP_DB = 6.5  # every NLOS gap exceeds this, so it still reads > 6 dB in 0.5 dB steps
 LOS_MAX_GAP_DB = 5.5  # every LOS gap is at most this, so it never reads > 6 dB
 CHORD_EPS_M = 1e-6  # a chord shorter than this is a graze, not a crossing
 REACH_CACHE_POINTS = 20_000  # corner visibility kept for this many end points (≈ 20 MB)
+BOX_MARGIN_M = 1e-6  # a piece whose box is farther than this from a segment's is not clipped
 INTERFACE_LOSS_DB = 0.72  # normal-incidence air→concrete transmission loss, 1 − |Γ|², εr 5.24
 
 
@@ -180,6 +182,9 @@ class MaterialMap:
     overlap is counted once); region R − 1 is everything outside the floor outline. The chord of
     a segment through a convex piece comes from Cyrus–Beck clipping against its half-planes
     nᵀx ≤ c; the outside chord is the segment length minus its chord inside the floor's pieces.
+    The clipping is compiled (``kernels.inside_fractions``, and ``kernels.material_free`` for
+    :meth:`clear`, which stops at the first piece that settles it), with the numbers of the
+    numpy form it replaced.
     """
 
     _cache: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
@@ -195,14 +200,24 @@ class MaterialMap:
                 pieces.append(ring)
                 owner.append(k)
         self._obstacle = self._half_planes(pieces)
+        self._obstacle_box = self._boxes(pieces)
         self._owner = np.zeros((len(pieces), self.regions))
         self._owner[np.arange(len(pieces)), owner] = 1.0
-        self._floor = self._half_planes(_convex_pieces(area))
+        self._owner_index = np.array(owner, dtype=np.int64)
+        floor = _convex_pieces(area)
+        self._floor = self._half_planes(floor)
+        self._floor_box = self._boxes(floor)
+        # Every obstacle one convex piece, and the floor too: no sums over pieces to order.
+        self._one_piece_each = len(floor) == 1 and len(set(owner)) == len(owner)
         # Shortest paths around the material bend only at free space's reflex corners.
         free = area.difference(taken)
         self.corners = _reflex_corners(free)
         self._corner_paths = self._shortest_paths()
-        self._reach_cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # Corner reach per end point (_reach): rows (slots, 2, V), slot of each point's bytes.
+        self._reach_rows = np.zeros((0, 2, len(self.corners)))
+        self._reach_slot: dict[bytes, int] = {}
+        self._reach_keys: list[bytes] = []  # the point held in each slot
+        self._reach_next = 0
 
     @classmethod
     def of(cls, world: SegmentWorld) -> MaterialMap:
@@ -226,30 +241,35 @@ class MaterialMap:
         return normal, offset
 
     @staticmethod
-    def _inside_fraction(a, b, planes, chunk: int = 16384) -> np.ndarray:
+    def _boxes(rings: list[np.ndarray]) -> np.ndarray:
+        """(P, 4) bounding boxes (x0, y0, x1, y1) of the pieces, for the kernels' early-outs."""
+        return np.array([[*r.min(axis=0), *r.max(axis=0)] for r in rings]).reshape(-1, 4)
+
+    @staticmethod
+    def _inside_fraction(a, b, planes, boxes) -> np.ndarray:
         """(M, P): the share of each segment a→b inside each convex piece (Cyrus–Beck)."""
         normal, offset = planes
-        out = np.zeros((len(a), len(normal)))
-        if not len(normal):
-            return out
-        for i in range(0, len(a), chunk):
-            p, d = a[i : i + chunk], b[i : i + chunk] - a[i : i + chunk]
-            num = offset[None] - np.einsum("mi,psi->mps", p, normal)
-            den = np.einsum("mi,psi->mps", d, normal)
-            parallel = np.abs(den) <= 1e-12
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = num / np.where(parallel, 1.0, den)
-            t_in = np.where(~parallel & (den < 0), t, -np.inf).max(axis=-1)
-            t_out = np.where(~parallel & (den > 0), t, np.inf).min(axis=-1)
-            outside = (parallel & (num < 0)).any(axis=-1)
-            frac = np.clip(np.minimum(t_out, 1.0) - np.maximum(t_in, 0.0), 0.0, None)
-            out[i : i + chunk] = np.where(outside, 0.0, frac)
-        return out
+        return kernels.inside_fractions(
+            np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float),
+            normal, offset, boxes, BOX_MARGIN_M,
+        )  # fmt: skip
 
     def clear(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(M,) bool: the segment a→b passes through no material (chord below ``CHORD_EPS_M``)."""
-        length = np.linalg.norm(np.asarray(b, float) - np.asarray(a, float), axis=-1)
-        return self.fractions(a, b).sum(axis=1) * length.reshape(-1) <= CHORD_EPS_M
+        """(M,) bool: the segment a→b passes through no material (chord below ``CHORD_EPS_M``):
+        ``fractions(a, b).sum(axis=1) · |b − a| ≤ CHORD_EPS_M``, asked piece by piece, each
+        segment only until the answer is certain."""
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+        state = kernels.material_free(
+            a, b, *self._obstacle, self._obstacle_box, *self._floor, self._floor_box,
+            BOX_MARGIN_M, CHORD_EPS_M,
+        )  # fmt: skip
+        out = state == 1
+        close = np.flatnonzero(state == 2)  # within rounding of the limit: sum as numpy does
+        if close.size:
+            length = np.linalg.norm(b[close] - a[close], axis=-1)
+            out[close] = self.fractions(a[close], b[close]).sum(axis=1) * length <= CHORD_EPS_M
+        return out
 
     def _shortest_paths(self) -> np.ndarray:
         """(V, V) shortest free-space path lengths between corners (inf where none)."""
@@ -264,28 +284,55 @@ class MaterialMap:
         """(U, V) each: straight distance from each point to each corner it sees (inf if
         hidden), and the shortest distance onward to the point *through* each corner i,
         min_j G_ij + reach_j. Cached per point: base stations stand still for many calls."""
-        rows = [self._reach_cache.get(p.tobytes()) for p in points]
-        missing = [i for i, r in enumerate(rows) if r is None]
-        if missing:
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+        raw = points.tobytes()
+        keys = [raw[k : k + 16] for k in range(0, len(raw), 16)]
+        slot_of = self._reach_slot
+        slots = np.array([slot_of.get(key, -1) for key in keys], dtype=np.int64)
+        out = np.empty((len(keys), *self._reach_rows.shape[1:]))
+        hit = slots >= 0
+        out[hit] = self._reach_rows[slots[hit]]
+        missing = np.flatnonzero(~hit)
+        if missing.size:
             v = self.corners
             new = points[missing]
-            p = np.repeat(new, len(v), axis=0)
-            q = np.tile(v, (len(new), 1))
-            dist = np.where(self.clear(p, q), np.linalg.norm(q - p, axis=1), np.inf)
-            reach = dist.reshape(len(new), len(v))
-            onward = np.empty_like(reach)
-            for k in range(0, len(new), 256):
-                onward[k : k + 256] = (self._corner_paths[None] + reach[k : k + 256, None]).min(-1)
-            for i, r, o in zip(missing, reach, onward, strict=True):
-                rows[i] = (r, o)
-                self._reach_cache[points[i].tobytes()] = rows[i]
-            while len(self._reach_cache) > REACH_CACHE_POINTS:
-                self._reach_cache.popitem(last=False)
-        return np.array([r for r, _ in rows]), np.array([o for _, o in rows])
+            reach, state = kernels.corner_sight(
+                new, v, *self._obstacle, self._obstacle_box, *self._floor, self._floor_box,
+                BOX_MARGIN_M, CHORD_EPS_M,
+            )  # fmt: skip
+            u, j = np.nonzero(state == 2)  # within rounding of the limit: as clear() decides
+            if u.size:
+                seen = self.clear(new[u], v[j])
+                reach[u[seen], j[seen]] = np.linalg.norm(v[j[seen]] - new[u[seen]], axis=1)
+            rows = np.stack([reach, kernels.through_corners(self._corner_paths, reach)], axis=1)
+            out[missing] = rows
+            self._keep_reach([keys[i] for i in missing.tolist()], rows)
+        return out[:, 0], out[:, 1]
 
-    def detour(
-        self, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None, chunk: int = 4096
-    ) -> np.ndarray:
+    def _keep_reach(self, keys: list[bytes], rows: np.ndarray) -> None:
+        """Cache ``rows`` (n, 2, V) under ``keys``, overwriting the oldest once
+        ``REACH_CACHE_POINTS`` are kept (a ring of slots)."""
+        keys, rows = keys[-REACH_CACHE_POINTS:], rows[-REACH_CACHE_POINTS:]
+        start = self._reach_next
+        slots = (start + np.arange(len(keys))) % REACH_CACHE_POINTS
+        self._reach_next = int(slots[-1]) + 1
+        store, need = self._reach_rows, int(slots.max()) + 1
+        if need > len(store):  # grow by doubling, up to the cap
+            size = min(REACH_CACHE_POINTS, max(need, 2 * len(store)))
+            grown = np.empty((size, *store.shape[1:]))
+            grown[: len(store)] = store
+            self._reach_rows = store = grown
+            self._reach_keys += [b""] * (size - len(self._reach_keys))
+        store[slots] = rows
+        slot_of, owner = self._reach_slot, self._reach_keys
+        for s, key in zip(slots.tolist(), keys, strict=True):
+            old = owner[s]
+            if slot_of.get(old) == s:
+                del slot_of[old]
+            owner[s] = key
+            slot_of[key] = s
+
+    def detour(self, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None) -> np.ndarray:
         """(M,) length of the shortest path a→b through free space (floor plane), inf if none.
 
         The visibility-graph shortest path: straight where a sees b, else a → corner … corner →
@@ -301,21 +348,23 @@ class MaterialMap:
         if not len(self.corners):
             out[blocked] = np.inf
             return out
-        ua, ia = _unique_points(a[blocked])
-        ub, ib = _unique_points(b[blocked])
-        from_a, _ = self._reach(ua)
-        _, via = self._reach(ub)  # via[u, i] = min_j G_ij + |v_j − b_u|
-        for k in range(0, blocked.size, chunk):
-            sl = slice(k, k + chunk)
-            out[blocked[sl]] = (from_a[ia[sl]] + via[ib[sl]]).min(axis=1)
+        ends, index = _unique_points(np.concatenate([a[blocked], b[blocked]]))
+        reach, via = self._reach(ends)  # via[u, i] = min_j G_ij + |v_j − end_u|
+        ia, ib = index[: blocked.size], index[blocked.size :]
+        out[blocked] = kernels.shortest_detours(reach, ia, via, ib)
         return out
 
     def fractions(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(M, R): the share of each floor-plane segment a→b (M, 2 each) inside each region."""
-        a = np.asarray(a, dtype=float).reshape(-1, 2)
-        b = np.asarray(b, dtype=float).reshape(-1, 2)
-        out = self._inside_fraction(a, b, self._obstacle) @ self._owner
-        inside_floor = self._inside_fraction(a, b, self._floor).sum(axis=1)
+        a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+        if self._one_piece_each:  # the same numbers in one pass
+            return kernels.region_fractions(
+                a, b, *self._obstacle, self._obstacle_box, self._owner_index, self.regions,
+                *self._floor, self._floor_box, BOX_MARGIN_M,
+            )  # fmt: skip
+        out = self._inside_fraction(a, b, self._obstacle, self._obstacle_box) @ self._owner
+        inside_floor = self._inside_fraction(a, b, self._floor, self._floor_box).sum(axis=1)
         out[:, -1] = np.clip(1.0 - inside_floor, 0.0, 1.0)
         return out
 
@@ -420,7 +469,7 @@ def _sum_per_link(values: np.ndarray, link: np.ndarray, links: int) -> np.ndarra
     """(T, links): the entries (T, E) summed per link; ``link`` (E,) is sorted ascending."""
     out = np.zeros((values.shape[0], links))
     if link.size:
-        first = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])
+        first = np.flatnonzero(np.concatenate(([True], link[1:] != link[:-1])))
         out[:, link[first]] = np.add.reduceat(values, first, axis=1)
     return out
 
