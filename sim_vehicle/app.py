@@ -42,6 +42,7 @@ class RunStats:
     ticks: int = 0
     late_ticks: int = 0
     max_lag_s: float = 0.0
+    max_lag_at_s: float = 0.0  # simulated time of the worst lag
     clock_slip_s: float = 0.0  # simulated time the clock fell behind real time × speedup
     slips: int = 0
     sim_s: float = 0.0
@@ -163,7 +164,8 @@ class Simulator:
             await asyncio.sleep(max(deadline - loop.time(), 0.0))
             now = loop.time()
             lag = now - deadline
-            stats.max_lag_s = max(stats.max_lag_s, lag)
+            if lag > stats.max_lag_s:
+                stats.max_lag_s, stats.max_lag_at_s = lag, fleet.time
             if lag > period:
                 stats.late_ticks += 1
             if lag > catch_up:

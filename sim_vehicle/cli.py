@@ -29,6 +29,7 @@ import sys
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from sim_vehicle.app import Simulator
@@ -193,6 +194,28 @@ class SimVehicleApp:
             self.fleet_extras["speedup"] = args.speedup
         if args.uwb:
             self._add_uwb_console(args)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (on a fresh machine: compile) every compiled kernel before the clock starts.
+
+        A kernel's first call mid-run stalls the physics for seconds on a fresh machine. A
+        throwaway fleet and console, so the run's own state and random draws are untouched.
+        """
+        fleet = Fleet(self.world, FLAVORS[self.args.flavor], min(self.args.count, 3))
+        fleet.pos[:, 2] = 1.0  # airborne: the wall checks and scans run
+        fleet.vel[:, 0] = 1.0
+        for _ in range(3):
+            fleet.step()
+        fleet.scan(np.arange(fleet.count))
+        if self.args.uwb:
+            console = ConsoleEngine(
+                self.world, FleetUwbNodes(fleet, self.world),
+                UwbErrorModel(max_range_m=self.world.spec.uwb.max_range_m),
+                tag_rate_hz=self.args.uwb_rate, base_rate_hz=self.args.uwb_base_rate,
+            )  # fmt: skip
+            for k in range(3):
+                console.step(k * console.tick_s * 10)
 
     def _add_uwb_console(self, args: argparse.Namespace) -> None:
         """The simulated UWB console, stepped by the simulator's clock after every tick."""
