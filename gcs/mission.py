@@ -84,7 +84,9 @@ CONTROL_MODES = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 LAND_MODES = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
 MODE_GRACE_S = 1.0  # vehicle time out of velocity control before the GCS reacts
 LAND_ATTEMPTS = 3  # NAV_LAND transactions (each already retried by the bridge)
-ENGINE_NICENESS = 10  # the engine process yields the CPU to the links (and, here, to sims)
+# The engine process yields the CPU to the links (and, here, to sims), but not so far that a
+# busy neighbour at the default priority starves it (nice 10 left it a tenth of a core).
+ENGINE_NICENESS = 5
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
 PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
@@ -706,6 +708,9 @@ class Supervisor:
             "OBSTACLE_DISTANCE": self.mission.sensor.rate_hz,
             "EXTENDED_SYS_STATE": 2.0,
             "SYS_STATUS": 1.0,
+            # GPS-denied: unused, and decoding them for a whole fleet costs the links' time.
+            "GLOBAL_POSITION_INT": 0.0,
+            "GPS_RAW_INT": 0.0,
         }
 
         async def ask(slot: Slot) -> None:

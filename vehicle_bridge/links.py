@@ -29,7 +29,9 @@ Emit = Callable[..., None]
 _READ_SIZE = 1 << 16
 _MAX_TCP_BACKLOG = 1 << 20  # bytes queued for a slow TCP peer before frames are dropped
 _UDP_BUFFER_BYTES = 4 << 20
-_MAX_DRAIN = 10_000  # datagrams read per wake-up: bounded, so a flood cannot hold the loop
+# Datagrams read per wake-up: a few dozen at a time, so a backlog of telemetry never holds up
+# the setpoint ticks (the loop comes back while the socket stays readable).
+_MAX_DRAIN = 32
 _MAX_DATAGRAM = 1400  # bytes: corked frames joined up to this, well under any MTU
 _FAULT_REPORT_INTERVAL = 1.0
 
@@ -151,10 +153,12 @@ def _chunks(frames: list[bytes]) -> list[bytes]:
 
 
 class _UdpLink(Link):
-    """A non-blocking UDP socket read by the event loop, every waiting datagram per wake-up.
+    """A non-blocking UDP socket read by the event loop, up to ``_MAX_DRAIN`` datagrams per
+    wake-up (the loop comes back while it stays readable, after the other ready callbacks).
 
     (An asyncio datagram transport reads one datagram per loop iteration: a loop busy with a
-    fleet falls behind the telemetry of hundreds of vehicles.)
+    fleet falls behind the telemetry of hundreds of vehicles. Reading all that waits in one go
+    would hold up the setpoint ticks behind a backlog.)
     """
 
     _sock: socket.socket | None = None
