@@ -319,3 +319,36 @@ def test_a_failing_event_callback_does_not_stop_the_link(make_peer) -> None:
 
     run(main())
     assert "vehicle_discovered" in calls and "command_acked" in calls
+
+
+def test_a_telemetry_backlog_is_read_in_bounded_batches_and_setpoints_go_out_between() -> None:
+    """A UDP backlog (a GCS that fell behind a fleet's telemetry) is read a batch at a time:
+    one wake-up takes at most _MAX_DRAIN datagrams, so the setpoint ticks run in between,
+    and every datagram is still read in the end."""
+    from vehicle_bridge import links as links_module
+
+    port = free_port()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    beat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+    backlog = 10 * links_module._MAX_DRAIN
+
+    async def main():
+        async with Network([f"udpin:127.0.0.1:{port}"]) as net:
+            link = net.links[0]
+            loop = asyncio.get_running_loop()
+            loop.remove_reader(link._sock.fileno())  # the test drives the reads
+            for _ in range(backlog):
+                sender.sendto(beat.pack(mav), ("127.0.0.1", port))
+            await asyncio.sleep(0.2)  # all of it waiting in the socket
+            before = link.codec.counters.frames_in
+            link._readable()
+            assert link.codec.counters.frames_in - before == links_module._MAX_DRAIN
+            while link.codec.counters.frames_in - before < backlog:
+                link._readable()
+            assert link.codec.counters.frames_in - before == backlog
+
+    try:
+        run(main())
+    finally:
+        sender.close()
