@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import math
 import signal
 import sys
@@ -513,8 +514,12 @@ class CompanionApp:
                 await link.close()
             if self.endpoint is not None:
                 self.endpoint.close()
-        for row in self.core.summary():
+        rows = self.core.summary()
+        for row in rows:
             print(f"companion: {row}", flush=True)
+        if args.stats_json:
+            report = {"vehicles": rows, "uwb_bytes_dropped": getattr(self.endpoint, "dropped", 0)}
+            write_atomically(args.stats_json, json.dumps(report, indent=2))
         return 0
 
     async def _loop_until(self, stop: asyncio.Event) -> None:
@@ -570,6 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--write-fleet", type=Path, help="write the fleet file plus its uwb entry here, atomically"
     )
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
+    p.add_argument("--stats-json", type=Path, help="write what was tracked and sent, as JSON")
     fence = p.add_argument_group("ArduPilot SITL's own proximity simulation instead")
     fence.add_argument(
         "--upload-fence",
