@@ -54,6 +54,7 @@ import json
 import math
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -331,6 +332,11 @@ class CompanionCore:
             states[nid] = NodeState(Role.TAG, (*walk.position(t), TAG_HEIGHT_M))
         return states
 
+    def set_signing_clock(self, unix_time_s: float) -> None:
+        """Keep the signatures' timestamps near real time (when signing)."""
+        for encoder in self.encoders.values():
+            encoder.set_clock(unix_time_s)
+
     def summary(self) -> list[dict[str, object]]:
         return [
             {
@@ -529,7 +535,11 @@ class CompanionApp:
             periods.append(self.engine.tick_s)
         tick = min(min(periods) / self.fleet.speedup, 0.05)  # wall s
         end = math.inf if self.args.duration is None else loop.time() + self.args.duration
+        last_clock = -math.inf
         while not stop.is_set() and loop.time() < end:
+            if self.fleet.key is not None and loop.time() - last_clock >= 1.0:
+                self.core.set_signing_clock(time.time())  # pymavlink only increments it
+                last_clock = loop.time()
             t = self.now()
             self._send(self.core.poll(t))
             if self.engine is not None:

@@ -305,3 +305,17 @@ def test_fleet_file_scenario_and_key_paths_resolve_beside_the_file(tmp_path: Pat
 def test_cli_names_a_bad_fleet_file(tmp_path: Path, capsys) -> None:
     assert companion.main(["--fleet", str(tmp_path / "missing.yaml")]) == 2
     assert "missing.yaml" in capsys.readouterr().err
+
+
+def test_frames_are_signed_with_the_fleets_key(small) -> None:
+    from sim_vehicle.protocol import SignatureGate
+
+    key = bytes(range(32))
+    core = CompanionCore(small, [(1, HOME)], key=key)
+    core.set_signing_clock(1.7e9)
+    gate = SignatureGate(key)
+    gate.set_clock(1.7e9)
+    feed(core, 0.0, heartbeat(), simstate(HOME, 0.0))
+    msgs = [m for _, m in decode(core.poll(0.5))]
+    assert {m.get_type() for m in msgs} >= {"HEARTBEAT", "OBSTACLE_DISTANCE", "COMMAND_LONG"}
+    assert all(gate.verify(m) for m in msgs)
