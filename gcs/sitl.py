@@ -1,10 +1,10 @@
 """``gcs sitl``: start N real autopilots in software-in-the-loop and write their fleet file.
 
-The autopilots are built outside this repository (README, "Real autopilots"); this command
-only starts them, each in its own scratch directory under ``--dir`` (its EEPROM, logs and
-``sitl.log``), with a home position matching the scenario's start box, waits until every one
-serves MAVLink, writes the fleet file ``gcs run`` reads, and keeps them running until Ctrl-C
-or SIGTERM, when it stops them all.
+The autopilots are built outside this repository (README, "Real autopilots in SITL"); this
+command only starts them, each in its own scratch directory ``instance-i`` under ``--dir``
+(its parameters, logs and ``sitl.log``), with a home position matching the scenario's start
+box, waits until every one serves MAVLink, writes the fleet file ``gcs run`` reads, and keeps
+them running until Ctrl-C or SIGTERM, when it stops them all.
 
 ArduCopter (``--ardupilot PATH_TO_arducopter``), instance i::
 
@@ -14,12 +14,13 @@ ArduCopter (``--ardupilot PATH_TO_arducopter``), instance i::
 serves MAVLink on TCP 5760 + 10·i (SERIAL0: the ground station; SERIAL1 at 5762 + 10·i is
 free for a companion computer). ``copter.parm`` is found beside the build
 (``Tools/autotest/default_params/copter.parm`` of its source tree) unless ``--defaults``
-names it.
+names it. ``-w`` wipes the EEPROM: every start has the defaults.
 
 Homes: the start-box points ``sim_vehicle`` would start its vehicles at (the same seeded
 lattice), mapped to latitude and longitude around a fixed geodetic origin of the scenario
-frame (flat earth, the origin ``sim_vehicle`` uses). Each vehicle's LOCAL_POSITION_NED then
-starts at its home, so the fleet file's ``origin`` is that point in the scenario frame.
+frame (flat earth, the origin ``sim_vehicle`` uses), at 488 m above mean sea level. Each
+vehicle's LOCAL_POSITION_NED then starts at its home, so the fleet file's ``origin`` is that
+point in the scenario frame, and every vehicle's local frame is the scenario frame shifted.
 
 SITL listens on every interface (it has no option to bind only loopback): run it, and the
 ground station, inside a network namespace of their own where that matters
@@ -31,13 +32,17 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import yaml
@@ -48,6 +53,11 @@ from sim_vehicle.world import World, load_world
 ARDUPILOT_BASE_PORT = 5760
 ARDUPILOT_PORT_STEP = 10
 READY_TIMEOUT_S = 60.0
+POLL_S = 0.2
+
+# Tells gcs sitl which instances serve MAVLink now, given those still waiting; it may block
+# for up to POLL_S.
+Probe = Callable[[list["Instance"]], set[int]]
 
 
 def start_points(world: World, count: int, seed: int) -> np.ndarray:
@@ -71,10 +81,17 @@ class SitlError(Exception):
     """SITL cannot be started as asked (a missing binary or defaults file, a port in use)."""
 
 
-class ArduPilotSitl:
-    """N ArduCopter SITL instances for one scenario."""
+class Sitl(ABC):
+    """N SITL instances of one autopilot for one scenario: start, wait, fleet file, stop.
 
-    flavor = "ardupilot"
+    A subclass says how instance i is started (:meth:`command`, :meth:`_instance`), what
+    must be free before it starts (:meth:`_check_free`) and how to tell it serves MAVLink
+    (:meth:`_probe`).
+    """
+
+    flavor: ClassVar[str]
+    option: ClassVar[str]  # the command-line option naming the binary
+    max_count: ClassVar[int]
 
     def __init__(
         self,
@@ -85,54 +102,45 @@ class ArduPilotSitl:
         *,
         seed: int = 0,
         speedup: float = 1.0,
-        defaults: Path | None = None,
     ) -> None:
         if not binary.is_file():
-            raise SitlError(f"--ardupilot {binary}: no such file (build it: README)")
-        if not 1 <= count <= 250:
-            raise SitlError(f"--count {count}: must be 1..250")
+            raise SitlError(f"{self.option} {binary}: no such file (build it: README)")
+        if not 1 <= count <= self.max_count:
+            raise SitlError(f"--count {count}: must be 1..{self.max_count}")
         if not speedup > 0:
             raise SitlError(f"--speedup {speedup}: must be > 0")
         self.binary = binary.resolve()
-        self.defaults = (defaults or self._defaults_beside(self.binary)).resolve()
-        if not self.defaults.is_file():
-            raise SitlError(f"defaults file {self.defaults} not found (give --defaults)")
         self.world = world
         self.speedup = speedup
         self.origins = start_points(world, count, seed)
-        self.homes = np.stack(geodetic(self.origins), axis=1)
-        self.instances = [
-            Instance(
-                i,
-                i + 1,
-                f"tcp:127.0.0.1:{ARDUPILOT_BASE_PORT + ARDUPILOT_PORT_STEP * i}",
-                ARDUPILOT_BASE_PORT + ARDUPILOT_PORT_STEP * i,
-                folder / f"instance-{i}",
-            )
-            for i in range(count)
-        ]
+        self.homes = np.stack(geodetic(self.origins), axis=1)  # (count, 2) latitude, longitude
+        self.instances = [self._instance(i, folder / f"instance-{i}") for i in range(count)]
 
-    @staticmethod
-    def _defaults_beside(binary: Path) -> Path:
-        """``Tools/autotest/default_params/copter.parm`` of the tree ``build/sitl/bin`` is in."""
-        return binary.parents[3] / "Tools/autotest/default_params/copter.parm"
+    @abstractmethod
+    def _instance(self, index: int, folder: Path) -> Instance: ...
 
-    def command(self, instance: Instance) -> list[str]:
-        lat, lon = self.homes[instance.index]
-        home = f"{lat:.8f},{lon:.8f},{HOME_AMSL_M:g},0"
-        cmd = [
-            str(self.binary), "-w", "--model", "quad", "-I", str(instance.index),
-            "--sysid", str(instance.sysid), "--home", home, "--defaults", str(self.defaults),
-        ]  # fmt: skip
-        if self.speedup != 1.0:
-            cmd += ["--speedup", f"{self.speedup:g}"]
-        return cmd
+    @abstractmethod
+    def command(self, instance: Instance) -> list[str]: ...
+
+    @abstractmethod
+    def _check_free(self, instance: Instance) -> None:
+        """Raise SitlError if what ``instance`` needs (ports, locks) is taken."""
+
+    @abstractmethod
+    def _probe(self) -> contextlib.AbstractContextManager[Probe]:
+        """A probe for :meth:`wait_ready`, holding whatever it needs while the wait lasts."""
+
+    @abstractmethod
+    def describe(self) -> str:
+        """One line: how many instances of what, and where the ground station reaches them."""
 
     def start(self) -> None:
         for instance in self.instances:
-            if _port_taken(instance.port):
+            try:
+                self._check_free(instance)
+            except SitlError:
                 self.stop()
-                raise SitlError(f"TCP port {instance.port} is in use: is SITL already running?")
+                raise
             instance.folder.mkdir(parents=True, exist_ok=True)
             log = (instance.folder / "sitl.log").open("w")
             instance.process = subprocess.Popen(
@@ -143,21 +151,22 @@ class ArduPilotSitl:
             log.close()
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> None:
-        """Until every instance accepts TCP connections (SITL then serves MAVLink)."""
+        """Until every instance serves MAVLink; SitlError if one exits or ``timeout`` s pass."""
         deadline = time.monotonic() + timeout
         waiting = list(self.instances)
-        while waiting:
-            for instance in list(waiting):
-                if instance.process.poll() is not None:
-                    log = (instance.folder / "sitl.log").read_text()[-2000:]
-                    raise SitlError(f"SITL instance {instance.index} exited:\n{log}")
-                if _port_taken(instance.port):
-                    waiting.remove(instance)
-            if waiting and time.monotonic() > deadline:
-                raise SitlError(
-                    f"SITL instance(s) {[w.index for w in waiting]} not serving after {timeout:g} s"
-                )
-            time.sleep(0.2)
+        with self._probe() as serving:
+            while waiting:
+                for instance in waiting:
+                    if instance.process.poll() is not None:
+                        log = (instance.folder / "sitl.log").read_text()[-2000:]
+                        raise SitlError(f"SITL instance {instance.index} exited:\n{log}")
+                ready = serving(waiting)
+                waiting = [w for w in waiting if w.index not in ready]
+                if waiting and time.monotonic() > deadline:
+                    raise SitlError(
+                        f"SITL instance(s) {[w.index for w in waiting]} not serving after "
+                        f"{timeout:g} s"
+                    )
 
     def fleet_document(self, scenario: str) -> dict[str, object]:
         doc: dict[str, object] = {
@@ -178,6 +187,8 @@ class ArduPilotSitl:
         return doc
 
     def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM every instance, SIGKILL one still there after ``timeout`` s; then SIGKILL
+        whatever is left of its process group (a child of a start cut short)."""
         for instance in self.instances:
             if instance.process is not None and instance.process.poll() is None:
                 instance.process.send_signal(signal.SIGTERM)
@@ -191,6 +202,72 @@ class ArduPilotSitl:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGKILL)  # its own session: the group is its id
+
+
+class ArduPilotSitl(Sitl):
+    """N ArduCopter SITL instances for one scenario."""
+
+    flavor = "ardupilot"
+    option = "--ardupilot"
+    max_count = 250
+
+    def __init__(
+        self,
+        binary: Path,
+        world: World,
+        count: int,
+        folder: Path,
+        *,
+        seed: int = 0,
+        speedup: float = 1.0,
+        defaults: Path | None = None,
+    ) -> None:
+        super().__init__(binary, world, count, folder, seed=seed, speedup=speedup)
+        self.defaults = (defaults or self._defaults_beside(self.binary)).resolve()
+        if not self.defaults.is_file():
+            raise SitlError(f"defaults file {self.defaults} not found (give --defaults)")
+
+    @staticmethod
+    def _defaults_beside(binary: Path) -> Path:
+        """``Tools/autotest/default_params/copter.parm`` of the tree ``build/sitl/bin`` is in."""
+        return binary.parents[3] / "Tools/autotest/default_params/copter.parm"
+
+    def _instance(self, index: int, folder: Path) -> Instance:
+        port = ARDUPILOT_BASE_PORT + ARDUPILOT_PORT_STEP * index
+        return Instance(index, index + 1, f"tcp:127.0.0.1:{port}", port, folder)
+
+    def command(self, instance: Instance) -> list[str]:
+        lat, lon = self.homes[instance.index]
+        home = f"{lat:.8f},{lon:.8f},{HOME_AMSL_M:g},0"
+        cmd = [
+            str(self.binary), "-w", "--model", "quad", "-I", str(instance.index),
+            "--sysid", str(instance.sysid), "--home", home, "--defaults", str(self.defaults),
+        ]  # fmt: skip
+        if self.speedup != 1.0:
+            cmd += ["--speedup", f"{self.speedup:g}"]
+        return cmd
+
+    def _check_free(self, instance: Instance) -> None:
+        if _port_taken(instance.port):
+            raise SitlError(f"TCP port {instance.port} is in use: is SITL already running?")
+
+    @contextlib.contextmanager
+    def _probe(self) -> Iterator[Probe]:
+        """Ready once its TCP server accepts connections (SITL then serves MAVLink)."""
+
+        def serving(waiting: list[Instance]) -> set[int]:
+            ready = {w.index for w in waiting if _port_taken(w.port)}
+            if len(ready) < len(waiting):
+                time.sleep(POLL_S)
+            return ready
+
+        yield serving
+
+    def describe(self) -> str:
+        first, last = self.instances[0].port, self.instances[-1].port
+        return f"{len(self.instances)} ArduCopter SITL instance(s) on TCP {first}..{last}"
 
 
 def _port_taken(port: int) -> bool:
@@ -222,14 +299,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _create(args: argparse.Namespace, world: World, folder: Path) -> Sitl:
+    common = {"seed": args.seed, "speedup": args.speedup}
+    return ArduPilotSitl(
+        args.ardupilot, world, args.count, folder, defaults=args.defaults, **common
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     world = load_world(args.scenario)
     folder = args.dir or args.write_fleet.resolve().parent / "sitl"
     try:
-        fleet = ArduPilotSitl(
-            args.ardupilot, world, args.count, folder, seed=args.seed, speedup=args.speedup,
-            defaults=args.defaults,
-        )  # fmt: skip
+        fleet = _create(args, world, folder)
     except SitlError as exc:
         print(f"gcs sitl: {exc}", file=sys.stderr)
         return 2
@@ -252,9 +333,8 @@ def run(args: argparse.Namespace) -> int:
         tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
         tmp.replace(args.write_fleet)  # atomically: a script may wait for it to appear
         print(
-            f"gcs sitl: {args.count} ArduCopter SITL instance(s) on TCP "
-            f"{fleet.instances[0].port}..{fleet.instances[-1].port}, scenario "
-            f"{world.spec.name}; fleet file {args.write_fleet}; Ctrl-C stops them",
+            f"gcs sitl: {fleet.describe()}, scenario {world.spec.name}; fleet file "
+            f"{args.write_fleet}; Ctrl-C stops them",
             flush=True,
         )
         end = math.inf if args.duration is None else time.monotonic() + args.duration
