@@ -16,14 +16,37 @@ free for a companion computer). ``copter.parm`` is found beside the build
 (``Tools/autotest/default_params/copter.parm`` of its source tree) unless ``--defaults``
 names it. ``-w`` wipes the EEPROM: every start has the defaults.
 
+PX4 with its built-in SIH simulator, no 3-D simulator (``--px4 PATH_TO_px4``, the ``bin/px4``
+of a ``px4_sitl_default`` build), instance i::
+
+    PX4_SYS_AUTOSTART=10040 PX4_SIMULATOR=sihsim PX4_SIM_MODEL=sihsim_quadx
+    PX4_HOME_LAT=LAT PX4_HOME_LON=LON PX4_HOME_ALT=ALT [PX4_SIM_SPEED_FACTOR=K]
+    px4 -i i -d BUILD/etc
+
+has system id i + 1 (its init script sets MAV_SYS_ID) and serves its offboard/API MAVLink
+link on UDP 14580 + i, sending to 127.0.0.1:14540 + i, where ``gcs run`` listens
+(``udpin:127.0.0.1:14540+i``). PX4's init script sends every instance from 9 on to 14549:
+those vehicles share that one link (``gcs run`` tells them apart by system id). Each instance
+also binds UDP 18570 + i (a QGroundControl link, sending to 14550), 14280 + i, 13030 + i and
+19450 + i, and looks for a DDS agent at 127.0.0.1:8888; its lock ``/tmp/px4_lock-i`` and
+socket ``/tmp/px4-sock-i`` are machine-wide, so one machine runs one PX4 instance i at a time,
+whatever the network namespaces. PX4 has no TCP server: an instance is ready once its
+heartbeat arrives on its GCS port (bound only while waiting, released before ``gcs run``
+binds it). The parameter and mission files in its directory are removed before it starts, so
+every start has the airframe's defaults, as ArduPilot's ``-w``; its flight logs (``log/``)
+stay; ``PX4_PARAM_<NAME>=VALUE`` in the environment still sets a parameter at every start
+(PX4's init script). SIH simulates GPS, barometer and magnetometer: PX4's estimator flies on
+GPS.
+
 Homes: the start-box points ``sim_vehicle`` would start its vehicles at (the same seeded
 lattice), mapped to latitude and longitude around a fixed geodetic origin of the scenario
 frame (flat earth, the origin ``sim_vehicle`` uses), at 488 m above mean sea level. Each
-vehicle's LOCAL_POSITION_NED then starts at its home, so the fleet file's ``origin`` is that
-point in the scenario frame, and every vehicle's local frame is the scenario frame shifted.
+vehicle's LOCAL_POSITION_NED then starts at its home (PX4: SIH_LOC_LAT0/LON0/H0, which its
+init script sets from PX4_HOME_*), so the fleet file's ``origin`` is that point in the
+scenario frame, and every vehicle's local frame is the scenario frame shifted.
 
-SITL listens on every interface (it has no option to bind only loopback): run it, and the
-ground station, inside a network namespace of their own where that matters
+SITL listens on every interface (neither autopilot has an option to bind only loopback): run
+it, and the ground station, inside a network namespace of their own where that matters
 (``unshare -n sh -c 'ip link set lo up; ...'``, as the tests do).
 """
 
@@ -31,8 +54,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import math
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -40,7 +65,7 @@ import sys
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
@@ -52,6 +77,10 @@ from sim_vehicle.world import World, load_world
 
 ARDUPILOT_BASE_PORT = 5760
 ARDUPILOT_PORT_STEP = 10
+PX4_GCS_BASE_PORT = 14540  # where instance i's offboard link sends (PX4's px4-rc.mavlink)
+PX4_SHARED_FROM = 9  # instances i ≥ 9 all send to 14540 + 9 = 14549
+PX4_OWN_PORTS = (14580, 18570, 14280, 13030, 19450)  # + i: what instance i binds
+PX4_LOCK = "/tmp/px4_lock-{}"  # PX4 posix: one server per instance number per machine
 READY_TIMEOUT_S = 60.0
 POLL_S = 0.2
 
@@ -72,9 +101,10 @@ class Instance:
     index: int
     sysid: int
     url: str  # what gcs run opens
-    port: int
+    port: int  # ArduPilot: its TCP server; PX4: the UDP port it sends to (the GCS side)
     folder: Path
     process: subprocess.Popen | None = None
+    env: dict[str, str] | None = field(default=None, repr=False)  # None: inherit ours
 
 
 class SitlError(Exception):
@@ -130,6 +160,9 @@ class Sitl(ABC):
     def _probe(self) -> contextlib.AbstractContextManager[Probe]:
         """A probe for :meth:`wait_ready`, holding whatever it needs while the wait lasts."""
 
+    def _prepare(self, instance: Instance) -> None:  # noqa: B027 (a hook, empty by default)
+        """Make ``instance.folder`` ready for a start (it exists)."""
+
     @abstractmethod
     def describe(self) -> str:
         """One line: how many instances of what, and where the ground station reaches them."""
@@ -142,11 +175,12 @@ class Sitl(ABC):
                 self.stop()
                 raise
             instance.folder.mkdir(parents=True, exist_ok=True)
+            self._prepare(instance)
             log = (instance.folder / "sitl.log").open("w")
             instance.process = subprocess.Popen(
-                self.command(instance), cwd=instance.folder, stdin=subprocess.DEVNULL,
-                stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                preexec_fn=_die_with_parent,
+                self.command(instance), cwd=instance.folder, env=instance.env,
+                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                start_new_session=True, preexec_fn=_die_with_parent,
             )  # fmt: skip
             log.close()
 
@@ -270,10 +304,163 @@ class ArduPilotSitl(Sitl):
         return f"{len(self.instances)} ArduCopter SITL instance(s) on TCP {first}..{last}"
 
 
+class Px4Sitl(Sitl):
+    """N PX4 SITL instances with the SIH simulator (quadrotor X) for one scenario."""
+
+    flavor = "px4"
+    option = "--px4"
+    max_count = 254  # system ids 1..254
+    autostart = 10040  # airframe 10040_sihsim_quadx
+    model = "sihsim_quadx"
+    state_files = ("parameters.bson", "parameters_backup.bson", "dataman")  # removed per start
+
+    def __init__(
+        self,
+        binary: Path,
+        world: World,
+        count: int,
+        folder: Path,
+        *,
+        seed: int = 0,
+        speedup: float = 1.0,
+    ) -> None:
+        super().__init__(binary, world, count, folder, seed=seed, speedup=speedup)
+        self.etc = self.binary.parent.parent / "etc"  # build/px4_sitl_default/{bin,etc}
+        if not (self.etc / "init.d-posix" / "rcS").is_file():
+            raise SitlError(
+                f"{self.etc}/init.d-posix/rcS not found: --px4 names the bin/px4 of a "
+                "px4_sitl_default build"
+            )
+        for instance in self.instances:
+            instance.env = self._environment(instance)
+
+    def _instance(self, index: int, folder: Path) -> Instance:
+        port = PX4_GCS_BASE_PORT + min(index, PX4_SHARED_FROM)
+        return Instance(index, index + 1, f"udpin:127.0.0.1:{port}", port, folder)
+
+    def _environment(self, instance: Instance) -> dict[str, str]:
+        lat, lon = self.homes[instance.index]
+        env = dict(os.environ)
+        env.pop("PX4_SIM_SPEED_FACTOR", None)  # only ours: the fleet file's speedup says it
+        env.update(
+            PX4_SYS_AUTOSTART=str(self.autostart),
+            PX4_SIMULATOR="sihsim",
+            PX4_SIM_MODEL=self.model,
+            PX4_HOME_LAT=f"{lat:.8f}",
+            PX4_HOME_LON=f"{lon:.8f}",
+            PX4_HOME_ALT=f"{HOME_AMSL_M:g}",
+        )
+        if self.speedup != 1.0:
+            # SIH's clock; the init script stretches COM_DL_LOSS_T, COM_OF_LOSS_T with it
+            env["PX4_SIM_SPEED_FACTOR"] = f"{self.speedup:g}"
+        return env
+
+    def command(self, instance: Instance) -> list[str]:
+        return [str(self.binary), "-i", str(instance.index), "-d", str(self.etc)]
+
+    def _check_free(self, instance: Instance) -> None:
+        if _px4_running(instance.index):
+            raise SitlError(
+                f"PX4 instance {instance.index} is already running on this machine "
+                f"({PX4_LOCK.format(instance.index)} is locked): stop it first"
+            )
+        for base in PX4_OWN_PORTS:
+            if not _udp_free("0.0.0.0", base + instance.index):
+                raise SitlError(
+                    f"UDP port {base + instance.index} is in use: is PX4 SITL already running?"
+                )
+        if instance.index <= PX4_SHARED_FROM and not _udp_free("127.0.0.1", instance.port):
+            raise SitlError(
+                f"UDP port {instance.port} (the ground station's side) is in use: is a "
+                "ground station or simulator already running?"
+            )
+
+    def _prepare(self, instance: Instance) -> None:
+        for name in self.state_files:
+            (instance.folder / name).unlink(missing_ok=True)
+
+    @contextlib.contextmanager
+    def _probe(self) -> Iterator[Probe]:
+        """Ready once a PX4 heartbeat from its system id arrives on its GCS port."""
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        sockets: dict[int, socket.socket] = {}
+        parsers: dict[int, mavlink.MAVLink] = {}
+        heard: set[tuple[int, int]] = set()  # (port, sysid)
+        try:
+            for port in sorted({i.port for i in self.instances}):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sockets[port] = s
+                s.bind(("127.0.0.1", port))
+                s.setblocking(False)
+                parsers[port] = mavlink.MAVLink(None)
+                parsers[port].robust_parsing = True
+        except OSError as exc:
+            for s in sockets.values():
+                s.close()
+            raise SitlError(f"cannot listen on UDP {port} for PX4's heartbeat: {exc}") from None
+
+        def serving(waiting: list[Instance]) -> set[int]:
+            ports = {w.port for w in waiting}
+            readable, _, _ = select.select([sockets[p] for p in ports], [], [], POLL_S)
+            for port, s in sockets.items():
+                if s not in readable:
+                    continue
+                with contextlib.suppress(BlockingIOError, ConnectionRefusedError):
+                    while True:
+                        data = s.recv(65536)
+                        for msg in parsers[port].parse_buffer(data) or []:
+                            if (
+                                msg.get_type() == "HEARTBEAT"
+                                and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4
+                            ):
+                                heard.add((port, msg.get_srcSystem()))
+            return {w.index for w in waiting if (w.port, w.sysid) in heard}
+
+        try:
+            yield serving
+        finally:
+            for s in sockets.values():
+                s.close()
+
+    def describe(self) -> str:
+        ports = sorted({i.port for i in self.instances})
+        where = f"{ports[0]}" if len(ports) == 1 else f"{ports[0]}..{ports[-1]}"
+        return f"{len(self.instances)} PX4 SIH SITL instance(s), GCS side UDP {where}"
+
+
 def _port_taken(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.5)
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _udp_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _px4_running(instance: int) -> bool:
+    """Whether a PX4 server holds instance ``instance``'s lock (a POSIX lock, as PX4 takes)."""
+    try:
+        fd = os.open(PX4_LOCK.format(instance), os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    except OSError:
+        return True  # someone else's lock file we cannot open: PX4 would fail on it too
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    else:
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
 
 
 def _die_with_parent() -> None:
@@ -287,13 +474,18 @@ def _die_with_parent() -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--ardupilot", type=Path, metavar="ARDUCOPTER", help="SITL binary")
+    which.add_argument(
+        "--px4", type=Path, metavar="PX4", help="bin/px4 of a px4_sitl_default build (SIH)"
+    )
     parser.add_argument("--count", type=int, required=True, help="number of instances")
     parser.add_argument("--scenario", default="small", help="bundled name or YAML file")
     parser.add_argument("--write-fleet", type=Path, required=True, help="fleet file to write")
     parser.add_argument("--dir", type=Path, help="scratch directories (default: beside the fleet)")
     parser.add_argument("--seed", type=int, default=0, help="start positions, as sim_vehicle's")
     parser.add_argument("--speedup", type=float, default=1.0, help="SITL clock rate")
-    parser.add_argument("--defaults", type=Path, help="parameter defaults (default: copter.parm)")
+    parser.add_argument(
+        "--defaults", type=Path, help="ArduPilot parameter defaults (default: copter.parm)"
+    )
     parser.add_argument(
         "--duration", type=float, help="stop after this many wall seconds (default: Ctrl-C)"
     )
@@ -301,6 +493,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _create(args: argparse.Namespace, world: World, folder: Path) -> Sitl:
     common = {"seed": args.seed, "speedup": args.speedup}
+    if args.px4 is not None:
+        if args.defaults is not None:
+            raise SitlError("--defaults is for --ardupilot (PX4 starts from its airframe's)")
+        return Px4Sitl(args.px4, world, args.count, folder, **common)
     return ArduPilotSitl(
         args.ardupilot, world, args.count, folder, defaults=args.defaults, **common
     )
