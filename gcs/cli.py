@@ -21,7 +21,7 @@ SUBCOMMANDS = {
     "run": ("gcs.run_cli", "deploy a real or simulated fleet from a fleet file over MAVLink"),
     "demo": ("gcs.demo", "78 simulated vehicles on the paper scenario, flown by gcs run"),
     "report": ("gcs.report", "draw the figures of a gcs run directory"),
-    "sitl": ("gcs.sitl", "start N ArduPilot SITL instances for a scenario, write their fleet"),
+    "sitl": ("gcs.sitl", "start N ArduPilot or PX4 SITL instances for a scenario, write their fleet"),
 }
 
 
