@@ -142,9 +142,12 @@ class MavlinkCodec:
             elif msg_id == BAD_DATA_ID:  # pymavlink gives BAD_DATA and UNKNOWN_n the id 0,
                 self._bad_data(msg)  # HEARTBEAT's, so the header's msgId tells them apart
             else:
-                # Unknown id: pymavlink cannot check its CRC, so it may be a false start too.
+                # Unknown id (PX4 sends several the dialect lacks): pymavlink cannot check its
+                # CRC, so it may be a false start too, unless a frame or the data's end follows.
                 self.counters.unknown += 1
-                self._rescan(msg.data)
+                rest = mav.buf[mav.buf_index :]
+                if rest and rest[0] not in _MARKERS:
+                    self._rescan(msg.data)
             msg = parse(b"")
         self.counters.frames_in += len(good)
         return good

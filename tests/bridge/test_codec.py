@@ -152,3 +152,33 @@ def test_key_files(tmp_path) -> None:
     bad_hex.write_text("zz" * 32)
     with pytest.raises(SigningKeyError, match="64 hex characters"):
         load_key(bad_hex)
+
+
+def unknown_frame(seq: int, msgid: int = 436, payload: bytes = b"\x05\x00\x00\x00\x01") -> bytes:
+    """A well-formed MAVLink 2 frame of a message this dialect lacks (PX4's CURRENT_MODE)."""
+    import struct
+
+    from pymavlink.generator.mavcrc import x25crc
+
+    head = struct.pack(
+        "<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq, 1, 1, msgid & 0xFFFF, msgid >> 16
+    )
+    crc = x25crc(head[1:] + payload)
+    crc.accumulate(bytes([7]))  # its CRC extra, unknown to the receiver
+    return head + payload + crc.crc.to_bytes(2, "little")
+
+
+def test_frames_of_unknown_messages_between_known_ones_are_not_corrupt() -> None:
+    """PX4 sends messages the ardupilotmega dialect lacks (ids 380, 410, 436, …): each is
+    counted unknown, not corrupt, and the frames around it all arrive."""
+    mav = sender()
+    beat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+    data = b""
+    for _ in range(20):
+        data += frame(mav, beat) + unknown_frame(mav.seq)
+        mav.seq = (mav.seq + 1) % 256
+    codec = MavlinkCodec()
+    got = codec.receive(data)
+    assert [m.get_type() for m in got] == ["HEARTBEAT"] * 20
+    assert codec.counters.unknown == 20
+    assert codec.counters.corrupt == 0, codec.counters.errors_by_reason
