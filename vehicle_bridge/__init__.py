@@ -19,7 +19,7 @@ Use from asyncio::
     await net.start()
     missing = await net.wait_for_vehicles({1, 2, 3}, timeout=30)   # set of absent sysids
     v = net.vehicles[1]                     # Vehicle; v.flavor is "px4" or "ardupilot"
-    await v.request_rates({"LOCAL_POSITION_NED": 10, "OBSTACLE_DISTANCE": 5})
+    await v.request_rates({"LOCAL_POSITION_NED": 10, v.autopilot.obstacle_message: 5})
     await v.set_ekf_origin(lat, lon, alt)   # ArduPilot without GPS: once, before arming
     await v.arm()                           # PX4: local position → arm
                                             # ArduPilot: EKF position → GUIDED → arm
@@ -35,8 +35,12 @@ Telemetry (``v.telemetry``): ``position_ned``, ``velocity_ned`` (m, m/s, local N
 ``attitude`` (roll, pitch, yaw rad), ``armed``, ``mode`` (e.g. "OFFBOARD", "GUIDED"),
 ``landed_state``, ``position_valid`` (EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; ask a PX4
 link that does not stream ESTIMATOR_STATUS for it), ``ekf_origin``, ``obstacle_distances``
-(:class:`ObstacleDistances`, metres per sector, with ``receive_time``), ``statustexts``,
-``last_heartbeat`` (monotonic s), ``link_quality`` (:class:`LinkQuality`).
+(:class:`ObstacleDistances`, metres per sector, with ``receive_time``, ``source`` and
+``widths_rad``: the one scan of the vehicle, from PX4's OBSTACLE_DISTANCE, a companion
+component's OBSTACLE_DISTANCE or ArduPilot's 8 DISTANCE_SENSOR proximity sectors; see
+:mod:`vehicle_bridge.telemetry`), ``obstacle_sources`` (the latest scan per source),
+``distance_sensors`` (latest DISTANCE_SENSOR per orientation, e.g. the downward rangefinder),
+``statustexts``, ``last_heartbeat`` (monotonic s), ``link_quality`` (:class:`LinkQuality`).
 
 Events (``BridgeEvent.kind``): see :mod:`vehicle_bridge.events`.
 """
@@ -56,7 +60,7 @@ from .errors import (
 )
 from .events import BridgeEvent
 from .network import Network
-from .telemetry import ObstacleDistances, StatusText, Telemetry
+from .telemetry import ObstacleDistances, RangeReading, StatusText, Telemetry
 from .tlog import TlogWriter
 from .urls import LinkSpec, parse_url
 from .vehicle import Vehicle
@@ -74,6 +78,7 @@ __all__ = [
     "MavlinkCodec",
     "Network",
     "ObstacleDistances",
+    "RangeReading",
     "SetpointError",
     "SigningKeyError",
     "StatusText",

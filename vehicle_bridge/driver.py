@@ -5,8 +5,11 @@ Sans-IO like the codec: it is fed (message, link, source address, time) and call
 by message id and one by system id; telemetry decoders write into the vehicle's slots.
 
 A vehicle is created from the first HEARTBEAT of component 1 (the autopilot) whose autopilot is
-not MAV_AUTOPILOT_INVALID, keyed by system id. Messages of other components, and of systems not
-yet seen to beat, are ignored.
+not MAV_AUTOPILOT_INVALID, keyed by system id. Messages of systems not yet seen to beat are
+ignored. Of other components of a known system only the messages in ``COMPONENT_DECODERS``
+are taken (OBSTACLE_DISTANCE from a companion computer's lidar): they fill that vehicle's
+telemetry, and nothing else of theirs (heartbeats, acks) reaches the vehicle, so a companion
+never becomes a vehicle of its own nor answers for the autopilot.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .autopilots import autopilot_for
-from .telemetry import TELEMETRY_DECODERS, StatusText
+from .telemetry import COMPONENT_DECODERS, TELEMETRY_DECODERS, StatusText
 from .vehicle import AUTOPILOT_COMPONENT, SetpointStreamer, Vehicle
 
 if TYPE_CHECKING:
@@ -45,6 +48,9 @@ class Driver:
         self._streamer = streamer
         self._own_ids = own_ids
         self._decoders = TELEMETRY_DECODERS
+        self._component_decoders = COMPONENT_DECODERS
+        #: Messages taken from components other than the autopilot, by (sysid, compid).
+        self.component_messages: dict[tuple[int, int], int] = {}
         self._handlers: dict[int, Callable[[Vehicle, Any, Link, Any, float], None]] = {
             HEARTBEAT_ID: self._on_heartbeat,
             mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
@@ -54,6 +60,7 @@ class Driver:
     def handle(self, msg, link: Link, address: Any, now: float) -> None:
         header = msg._header
         if header.srcComponent != AUTOPILOT_COMPONENT:
+            self._from_component(msg, header, now)
             return
         # The header's id, not msg.id: STATUSTEXT has a field "id" that hides the class one.
         msg_id = header.msgId
@@ -72,6 +79,21 @@ class Driver:
             if handler is None:
                 return
             handler(vehicle, msg, link, address, now)
+        if vehicle._waiters:
+            vehicle._check_waiters()
+
+    def _from_component(self, msg, header, now: float) -> None:
+        """A message of another component: only the companion's obstacle ranges count."""
+        decoder = self._component_decoders.get(header.msgId)
+        if decoder is None:
+            return
+        vehicle = self.vehicles.get(header.srcSystem)
+        if vehicle is None:
+            self.ignored += 1
+            return
+        decoder(vehicle.telemetry, msg, now)
+        key = (header.srcSystem, header.srcComponent)
+        self.component_messages[key] = self.component_messages.get(key, 0) + 1
         if vehicle._waiters:
             vehicle._check_waiters()
 

@@ -24,7 +24,8 @@ if TYPE_CHECKING:
     from .links import Link
 
 #: Where REQUEST_DATA_STREAM finds each message on ArduPilot (GCS_Common.cpp stream tables).
-#: OBSTACLE_DISTANCE is not in ArduPilot's tables; it goes with DISTANCE_SENSOR in EXTRA3.
+#: OBSTACLE_DISTANCE is not in ArduPilot's tables (ArduPilot never sends it: its proximity
+#: sectors are DISTANCE_SENSOR, in EXTRA3); a PX4 asked this way gets it with EXTRA3 too.
 DATA_STREAM_OF_MESSAGE = {
     "SYS_STATUS": mavlink.MAV_DATA_STREAM_EXTENDED_STATUS,
     "EXTENDED_SYS_STATE": mavlink.MAV_DATA_STREAM_EXTENDED_STATUS,

@@ -71,6 +71,9 @@ DISARM_DELAY_S = 10.0
 class ArduPilot(Autopilot):
     flavor: ClassVar[str] = "ardupilot"
     min_setpoint_rate_hz: ClassVar[float] = 2.0 / GUID_TIMEOUT_S
+    # AP_Proximity never sends OBSTACLE_DISTANCE: its sectors go out as DISTANCE_SENSOR
+    # (GCS_MAVLINK::send_proximity), all of them at the DISTANCE_SENSOR rate.
+    obstacle_message: ClassVar[str] = "DISTANCE_SENSOR"
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         return COPTER_MODES.get(custom_mode, f"MODE_{custom_mode}")

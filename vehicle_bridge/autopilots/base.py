@@ -34,6 +34,8 @@ class Autopilot:
     takeoff_timeout: ClassVar[float] = 30.0
     #: Fraction of the takeoff altitude that counts as "reached".
     takeoff_altitude_fraction: ClassVar[float] = 0.9
+    #: The message the autopilot itself reports obstacle ranges in (the one to ask a rate of).
+    obstacle_message: ClassVar[str] = "OBSTACLE_DISTANCE"
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         """Human-readable mode name of a HEARTBEAT."""
