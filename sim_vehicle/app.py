@@ -127,6 +127,8 @@ class Simulator:
         now = time.time()
         for v in self.fleet.vehicles:
             v.encoder.set_clock(now)
+        if self.fleet.companions is not None:
+            self.fleet.companions.set_clock(now)
         for link in self.links:
             if isinstance(link.gate, SignatureGate):
                 link.gate.set_clock(now)

@@ -27,8 +27,8 @@ if TYPE_CHECKING:
 
 M = mavlink
 
-# Message id -> default rate in Hz (0: off until requested). OBSTACLE_DISTANCE follows the
-# scenario's sensor spec and is filled in by the fleet.
+# Message id -> default rate in Hz (0: off until requested). The obstacle stream (each
+# flavor's ``obstacle_stream``) follows the scenario's sensor spec and is filled in by the fleet.
 COMMON_STREAMS: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -38,7 +38,6 @@ COMMON_STREAMS: dict[int, float] = {
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.2,
-    M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: 5.0,
 }
 
 
@@ -86,7 +85,9 @@ class Px4Vehicle(Vehicle):
         "STABILIZED": (7, 0),
     }
     modes: ClassVar[dict[str, int]] = {n: m << 16 | s << 24 for n, (m, s) in _main_sub.items()}
-    streams: ClassVar[dict[int, float]] = dict(COMMON_STREAMS)
+    # PX4's collision prevention publishes OBSTACLE_DISTANCE (72 sectors) itself.
+    obstacle_stream = M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
+    streams: ClassVar[dict[int, float]] = {**COMMON_STREAMS, obstacle_stream: 5.0}
     # COM_OBL_RC_ACT / NAV_DLL_ACT values this simulator can fly.
     OBL_LAND, OBL_HOLD, OBL_DISARM = 4, 5, 7
 
@@ -395,8 +396,12 @@ class ArduPilotVehicle(Vehicle):
         "BRAKE",
     }
     _armable: ClassVar[set[str]] = {"STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "POSHOLD"}
+    # AP_Proximity never sends OBSTACLE_DISTANCE: GCS_MAVLINK::send_proximity reports its 8
+    # sectors (and the upward distance) as DISTANCE_SENSOR, all at the DISTANCE_SENSOR rate.
+    obstacle_stream = M.MAVLINK_MSG_ID_DISTANCE_SENSOR
     streams: ClassVar[dict[int, float]] = {
         **COMMON_STREAMS,
+        obstacle_stream: 5.0,
         M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
     }
     EKF_WARMUP_S: ClassVar[float] = 5.0
@@ -426,7 +431,7 @@ class ArduPilotVehicle(Vehicle):
         M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
         M.MAV_DATA_STREAM_EXTRA3: (
             M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
-            M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE,
+            M.MAVLINK_MSG_ID_DISTANCE_SENSOR,
         ),
     }
 
@@ -653,6 +658,12 @@ class ArduPilotVehicle(Vehicle):
                 self.start_land()
 
         self.start_failsafe("GCS", land, 0.0)
+
+    def interval_refused(self, msgid: int) -> int:
+        # GCS_MAVLINK::set_mavlink_message_id_interval: a message ArduPilot cannot schedule (no
+        # ap_message, e.g. OBSTACLE_DISTANCE) gets this text, and set_message_interval FAILED.
+        self.text(M.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({msgid})")
+        return M.MAV_RESULT_FAILED
 
     def _on_request_data_stream(self, msg: mavlink.MAVLink_message) -> None:
         groups = (

@@ -68,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-fleet", type=Path, help="write the fleet file for `gcs run` here")
     p.add_argument("--physics-hz", type=float, default=50.0, help="physics rate (default 50)")
     p.add_argument(
+        "--companion-lidar",
+        metavar="COMPID",
+        type=int,
+        help="a companion computer on component COMPID (e.g. 196 or 158) of every vehicle "
+        "sends its lidar's OBSTACLE_DISTANCE (72 sectors, body frame), either flavor",
+    )
+    p.add_argument(
         "--drift", type=float, default=0.0, help="odometry drift, m/sqrt(s) while flying (0: off)"
     )
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
@@ -178,6 +185,7 @@ class SimVehicleApp:
             key=self.key,
             physics_hz=args.physics_hz,
             drift_sigma=args.drift,
+            companion_compid=args.companion_lidar,
         )
         self.urls = vehicle_urls(args)
         faults = Faults(args.loss, args.latency / 1000.0, args.speedup, args.seed)

@@ -23,13 +23,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
 from sim_vehicle.protocol import FieldLayout, mavlink
 from sim_vehicle.vehicle import Vehicle
-from sim_vehicle.world import ScenarioError, World
+from sim_vehicle.world import ScenarioError, World, wedge_minima
+
+if TYPE_CHECKING:
+    from sim_vehicle.companion import Companions
 
 M = mavlink
 KP_XY = 1.0  # 1/s
@@ -48,6 +52,23 @@ LOCAL_POSITION_NED = FieldLayout.of(M.MAVLink_local_position_ned_message)
 ATTITUDE = FieldLayout.of(M.MAVLink_attitude_message)
 GLOBAL_POSITION_INT = FieldLayout.of(M.MAVLink_global_position_int_message)
 OBSTACLE_DISTANCE = FieldLayout.of(M.MAVLink_obstacle_distance_message)
+DISTANCE_SENSOR = FieldLayout.of(M.MAVLink_distance_sensor_message)
+# ArduPilot's proximity sectors over DISTANCE_SENSOR (AP_Proximity, GCS_MAVLINK::send_proximity):
+# ids PROXIMITY_SENSOR_ID_START + i for the 8 sectors of 45° (orientation i: YAW_45·i, body
+# frame), and id 10 + 8 + 1 with orientation PITCH_90 for the upward distance.
+PROXIMITY_SECTORS = 8
+PROXIMITY_SENSOR_ID_START = 10
+PROXIMITY_UP_ID = PROXIMITY_SENSOR_ID_START + PROXIMITY_SECTORS + 1
+NO_QUATERNION = [0.0, 0.0, 0.0, 0.0]
+
+
+def obstacle_cm(ranges: np.ndarray, min_range_m: float, max_range_m: float) -> np.ndarray:
+    """Ray-cast ranges (m) as OBSTACLE_DISTANCE centimetres: clipped to [min, max], and
+    ``max_distance + 1`` where nothing is in range (the message's convention)."""
+    min_cm, max_cm = round(min_range_m * 100), round(max_range_m * 100)
+    cm = np.clip(np.round(ranges * 100), min_cm, max_cm).astype(np.int64)
+    cm[ranges >= max_range_m - 1e-3] = max_cm + 1
+    return cm
 
 
 def geodetic(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,6 +103,7 @@ class Fleet:
         key: bytes | None = None,
         physics_hz: float = 50.0,
         drift_sigma: float = 0.0,
+        companion_compid: int | None = None,
     ) -> None:
         if not 1 <= count <= 254:
             raise ValueError(f"count {count}: one MAVLink network holds 1..254 vehicles")
@@ -127,6 +149,11 @@ class Fleet:
         self._init_streams(vehicle_class)
         self._scan_cache = np.full((n, self.spec.sensor.sectors), np.nan)
         self._scan_pos = np.full((n, 2), np.nan)
+        self.companions: Companions | None = None
+        if companion_compid is not None:
+            from sim_vehicle.companion import Companions
+
+            self.companions = Companions(self, companion_compid, key)
 
     def _start_positions(self, count: int) -> np.ndarray:
         """Seeded start points in the start box, 1 m apart when there is room, else closer."""
@@ -139,7 +166,7 @@ class Fleet:
     # ----- telemetry streams ------------------------------------------------------------------
     def _init_streams(self, vehicle_class: type[Vehicle]) -> None:
         rates = dict(vehicle_class.streams)
-        rates[M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE] = self.spec.sensor.rate_hz
+        rates[vehicle_class.obstacle_stream] = self.spec.sensor.rate_hz
         self.stream_ids = sorted(rates)
         self._stream_row = {msgid: k for k, msgid in enumerate(self.stream_ids)}
         default = np.array(
@@ -160,6 +187,7 @@ class Fleet:
             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._send_global_position,
             M.MAVLINK_MSG_ID_GPS_RAW_INT: self._send_gps_raw,
             M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: self._send_obstacle_distance,
+            M.MAVLINK_MSG_ID_DISTANCE_SENSOR: self._send_distance_sensor,
             M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self._send_ekf_status,
         }
 
@@ -346,6 +374,8 @@ class Fleet:
             for vehicle in self.vehicles:
                 vehicle.update(now)
         self._emit_telemetry()
+        if self.companions is not None:
+            self.companions.step(self.time)
 
     def _walls(self, old: np.ndarray, new: np.ndarray, new_v: np.ndarray) -> None:
         """Refuse steps into walls; report each new contact."""
@@ -469,8 +499,7 @@ class Fleet:
         sensor = self.spec.sensor
         ranges = self.scan(idx)
         min_cm, max_cm = round(sensor.min_range_m * 100), round(sensor.max_range_m * 100)
-        cm = np.clip(np.round(ranges * 100), min_cm, max_cm).astype(np.int64)
-        cm[ranges >= sensor.max_range_m - 1e-3] = max_cm + 1  # nothing within range
+        cm = obstacle_cm(ranges, sensor.min_range_m, sensor.max_range_m)
         distances = np.full((len(idx), 72), 65535, dtype=np.int64)  # UINT16_MAX: unused sector
         distances[:, : sensor.sectors] = cm
         inc = sensor.increment_deg
@@ -482,6 +511,42 @@ class Fleet:
                 [
                     t, M.MAV_DISTANCE_SENSOR_LASER, rows[k], round(inc), min_cm, max_cm,
                     float(inc), 0.0, M.MAV_FRAME_LOCAL_NED,
+                ],
+            )  # fmt: skip
+
+    def _send_distance_sensor(self, idx: np.ndarray) -> None:
+        """ArduPilot's proximity report: 8 DISTANCE_SENSOR sectors and the upward one.
+
+        Sector i is the least range of the ray scan over the body-frame wedge of 45° centred
+        on 45°·i from the nose (``wedge_minima``), in cm; ``max_distance`` exactly where nothing
+        is in range (ArduPilot fills an invalid face with ``distance_max``). The scenario has
+        no ceiling: the upward distance is always ``max_distance``.
+        """
+        sensor = self.spec.sensor
+        min_cm, max_cm = round(sensor.min_range_m * 100), round(sensor.max_range_m * 100)
+        wedges = wedge_minima(
+            self.scan(idx), sensor.increment_deg, PROXIMITY_SECTORS, self.yaw[idx]
+        )
+        cm = np.clip(np.round(wedges * 100), min_cm, max_cm).astype(np.int64)
+        cm[~(wedges < sensor.max_range_m - 1e-3)] = max_cm  # nothing in range (or no ray)
+        t = self._boot_ms()
+        laser = M.MAV_DISTANCE_SENSOR_LASER
+        rows = cm.tolist()
+        for k, i in enumerate(idx):
+            send = self.vehicles[i].send_fields
+            for sector, current in enumerate(rows[k]):
+                send(
+                    DISTANCE_SENSOR,
+                    [
+                        t, min_cm, max_cm, current, laser, PROXIMITY_SENSOR_ID_START + sector,
+                        sector, 0, 0.0, 0.0, NO_QUATERNION, 0,
+                    ],
+                )  # fmt: skip
+            send(
+                DISTANCE_SENSOR,
+                [
+                    t, min_cm, max_cm, max_cm, laser, PROXIMITY_UP_ID,
+                    M.MAV_SENSOR_ROTATION_PITCH_90, 0, 0.0, 0.0, NO_QUATERNION, 0,
                 ],
             )  # fmt: skip
 

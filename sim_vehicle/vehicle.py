@@ -94,6 +94,8 @@ class Vehicle:
     modes: ClassVar[dict[str, int]] = {}
     # Message id -> default rate (Hz) of the telemetry this flavor streams.
     streams: ClassVar[dict[int, float]] = {}
+    # The message the autopilot reports obstacle ranges in (at the scenario's sensor rate).
+    obstacle_stream: ClassVar[int] = M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
 
     def __init__(self, fleet: Fleet, index: int, sysid: int, key: bytes | None) -> None:
         self.fleet = fleet
@@ -528,7 +530,11 @@ class Vehicle:
         else:
             interval = us * 1e-6
         ok = self.fleet.set_interval(self.index, msgid, interval)
-        return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED
+        return M.MAV_RESULT_ACCEPTED if ok else self.interval_refused(msgid)
+
+    def interval_refused(self, msgid: int) -> int:
+        """The answer to SET_MESSAGE_INTERVAL for a message this vehicle does not stream."""
+        return M.MAV_RESULT_DENIED
 
     def _cmd_get_message_interval(self, p: list[float]) -> int:
         msgid = as_int(p[0], -1)

@@ -236,6 +236,31 @@ def bearing_unit(bearing_rad: np.ndarray) -> np.ndarray:
     return np.stack([np.sin(b), np.cos(b)], axis=-1)
 
 
+def wedge_minima(
+    ranges: np.ndarray, increment_deg: float, wedges: int = 8, yaw_rad: np.ndarray | float = 0.0
+) -> np.ndarray:
+    """A proximity sensor's sectors from ray scans: the least range in each of ``wedges``
+    sectors of 360°/wedges, as ArduPilot's proximity library reports them (AP_Proximity_
+    Boundary_3D: body yaw ψ falls in sector ⌊wrap₃₆₀(ψ + w/2) / w⌋, w = 360°/wedges).
+
+    ``ranges`` (N, K): ray k at bearing k·increment clockwise from north; ``yaw_rad`` (N,) or
+    scalar turns the wedges with the body (wedge 0 centred on the nose). Returns (N, wedges);
+    a wedge no ray falls in is NaN.
+    """
+    r = np.asarray(ranges, dtype=float)
+    r = r.reshape(-1, r.shape[-1])
+    width = 360.0 / wedges
+    body = np.arange(r.shape[1]) * increment_deg - np.degrees(np.asarray(yaw_rad, float))[..., None]
+    sector = (np.mod(body + width / 2, 360.0) // width).astype(np.intp) % wedges
+    sector = np.broadcast_to(sector, r.shape)
+    out = np.empty((r.shape[0], wedges))
+    for k in range(wedges):
+        inside = sector == k
+        out[:, k] = np.where(inside, r, np.inf).min(axis=1)
+        out[~inside.any(axis=1), k] = np.nan
+    return out
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 

@@ -71,9 +71,11 @@ def test_fly_a_simulated_fleet(flavor: str, tmp_path) -> None:
             assert await net.wait_for_vehicles({1, 2, 3}, timeout=30) == set()
             fleet = list(net.vehicles.values())
             assert {v.flavor for v in fleet} == {flavor}
+            # Each autopilot's own obstacle message: ArduPilot has no OBSTACLE_DISTANCE (it
+            # refuses the interval, as the real one does) and reports DISTANCE_SENSOR sectors.
             await asyncio.gather(
                 *(
-                    v.request_rates({"LOCAL_POSITION_NED": 10, "OBSTACLE_DISTANCE": 5})
+                    v.request_rates({"LOCAL_POSITION_NED": 10, v.autopilot.obstacle_message: 5})
                     for v in fleet
                 )
             )
@@ -97,6 +99,7 @@ def test_fly_a_simulated_fleet(flavor: str, tmp_path) -> None:
     assert results == {1: "landed", 2: "landed", 3: "landed"}, output
     assert moved > 0.3, output  # flew north under the bridge's velocity setpoint
     assert scan is not None and scan.distances_m.shape[0] > 0
+    assert scan.source == {"px4": "obstacle_distance", "ardupilot": "distance_sensor"}[flavor]
     finite = scan.distances_m[np.isfinite(scan.distances_m)]
     assert finite.size and np.all(finite >= scan.min_distance_m - 1e-9)
     assert not any(math.isnan(x) for x in scan.bearings_ned)
