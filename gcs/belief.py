@@ -9,6 +9,10 @@ are free and which hold an obstacle:
   and corners, where a 5° sector straddles an edge);
 * the cell holding a reported hit point is **occupied**.
 
+Coarse scans (ArduPilot's 45° proximity sectors, resampled by ``gcs.scans``) free their wedges
+the same way but mark no hits: the sector's obstacle is somewhere on a 45° arc, not at any one
+bearing, so the wall's cells stay unknown.
+
 Both flags are sticky: the fire may move obstacles, but a static map is what the paper assumes.
 A cell can be both (its centre is free but a wall passes through it): it is a place that needs
 cover but that no line of sight passes *through*.
@@ -159,15 +163,23 @@ class BeliefMap:
         return kernels.frontier(self.unknown, boundary, traversable, self._close_reach)
 
     # ----- learning from scans ---------------------------------------------------------------
-    def integrate_scans(self, positions: np.ndarray, ranges: np.ndarray) -> None:
+    def integrate_scans(
+        self, positions: np.ndarray, ranges: np.ndarray, localized: np.ndarray | None = None
+    ) -> None:
         """Learn from scans (M, sectors) in m taken at ``positions`` (M, 2).
 
-        A range ≥ the sensor's maximum means nothing was seen in that sector.
+        A range ≥ the sensor's maximum means nothing was seen in that sector. Where
+        ``localized[m]`` is False (a coarse proximity scan, ``gcs.scans``) the ranges free
+        space but mark no hit: the obstacle lies somewhere on the source wedge's arc, so its
+        cells stay unknown (opaque, not traversable) rather than become a phantom wall.
         """
         positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
         ranges = np.ascontiguousarray(ranges, dtype=float).reshape(len(positions), self.sectors)
         if len(positions) == 0:
             return
+        if localized is None:
+            localized = np.ones(len(positions), dtype=np.bool_)
+        localized = np.ascontiguousarray(localized, dtype=np.bool_).reshape(len(positions))
         changes = kernels.mark_scans(
             self.free,
             self.inside,
@@ -179,6 +191,7 @@ class BeliefMap:
             self.fine,
             positions,
             ranges,
+            localized,
             self.max_range,
             self.scan_stencil.offsets.astype(np.int64),
             SURFACE_JOIN_M,

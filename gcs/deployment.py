@@ -286,8 +286,18 @@ class DeploymentEngine:
         self.events.append(Event(t, kind, uav, dict(detail)))
 
     # ----- observations ----------------------------------------------------------------------
-    def observe_scans(self, uavs: np.ndarray, positions: np.ndarray, ranges: np.ndarray) -> None:
-        """Fresh OBSTACLE_DISTANCE scans (M, sectors) in m from ``uavs`` at ``positions``."""
+    def observe_scans(
+        self,
+        uavs: np.ndarray,
+        positions: np.ndarray,
+        ranges: np.ndarray,
+        localized: np.ndarray | None = None,
+    ) -> None:
+        """Fresh scans (M, sectors) in m from ``uavs`` at ``positions``.
+
+        ``localized`` (M,) says whose hits count (``gcs.scans``: False for coarse proximity
+        sectors, which free their wedge but do not place its obstacle); None: all of them.
+        """
         if len(uavs) == 0:
             return
         uavs = np.asarray(uavs, dtype=np.intp)
@@ -296,7 +306,9 @@ class DeploymentEngine:
         # Map only scans taken a fresh place: a hovering UAV keeps seeing the same floor.
         moved = ~(np.hypot(*(positions - self._mapped_at[uavs]).T) < MAP_AGAIN_AFTER_M)
         if moved.any():
-            self.belief.integrate_scans(positions[moved], ranges[moved])
+            self.belief.integrate_scans(
+                positions[moved], ranges[moved], None if localized is None else localized[moved]
+            )
             self._mapped_at[uavs[moved]] = positions[moved]
         if (~moved).any():
             self.belief.note_scan_positions(positions[~moved])

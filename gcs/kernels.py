@@ -25,6 +25,7 @@ def mark_scans(
     fine: int,
     positions: np.ndarray,
     ranges: np.ndarray,
+    localized: np.ndarray,
     max_range: float,
     offsets: np.ndarray,
     join_m: float,
@@ -39,7 +40,8 @@ def mark_scans(
     and of both neighbouring sectors (minus 5 cm). The hit of each sector marks its cell
     occupied, and neighbouring hits closer than ``join_m`` are joined by a densely sampled
     segment on the fine surface raster. A NaN range (sector unknown) frees nothing and hits
-    nothing.
+    nothing. A scan whose ``localized[m]`` is False (coarse proximity sectors) frees cells the
+    same way and hits nothing: its obstacle is somewhere on a wide arc, not at the sector.
 
     ``wall_cells`` (``wall_distance_at_centres``) is kept up to date in place: a new surface
     sample can only bring the cell centres within ``wall_cap`` of it closer to a surface.
@@ -70,6 +72,8 @@ def mark_scans(
             if dist < min(r0, r1, r2) - 0.05:
                 free[iy, ix] = True
                 changes += 1
+        if not localized[m]:
+            continue
         for k in range(sectors):
             r = ranges[m, k]
             if not r < max_range - 1e-6:  # nothing seen, or unknown (NaN)

@@ -73,6 +73,7 @@ from . import rundir
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
 from .fleet import FleetFile, UwbEntry, VehicleEntry
 from .safety import SetpointSafety
+from .scans import engine_scan, resample_scan
 from .scenario import Mission
 from .tags import TagPositioning, UwbFeed
 
@@ -177,6 +178,8 @@ class TickInput:
     landed: list[tuple[int, np.ndarray, float]]
     lost: list[int]
     regained: list[int]
+    #: (M,) whether each scan's hits are localized (``gcs.scans``); None: all are.
+    scan_localized: np.ndarray | None = None
 
 
 @dataclass
@@ -210,7 +213,7 @@ class EngineWorker:
         for uav in inp.regained:
             e.on_regained(uav, inp.t)
         if len(inp.scan_uavs):
-            e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges)
+            e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
         cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)
         events = e.events[self._events_seen :]
         self._events_seen = len(e.events)
@@ -309,32 +312,6 @@ def _percentiles(values: list[float]) -> dict[str, float] | None:
     }
 
 
-def resample_scan(scan, sectors: int, max_range_m: float) -> np.ndarray:
-    """An OBSTACLE_DISTANCE scan as the engine wants it: ``sectors`` ranges, sector k at
-    bearing k·360°/sectors from north, ≥ max_range_m where nothing was seen.
-
-    The nearest reported sector fills each engine sector. Unknown sectors (NaN) stay NaN: the
-    engine's map learns nothing from them.
-    """
-    d = np.minimum(np.asarray(scan.distances_m, dtype=float), max_range_m)
-    bearings = scan.bearings_ned
-    key = (id(bearings), sectors)
-    cached = _SECTOR_MAPS.get(key)
-    if cached is None or cached[0] is not bearings:
-        b = np.asarray(bearings, dtype=float)
-        target = np.arange(sectors) * (2 * math.pi / sectors)
-        gap = np.abs(np.mod(target[:, None] - b[None, :] + math.pi, 2 * math.pi) - math.pi)
-        index = np.argmin(gap, axis=1)
-        identity = len(b) == sectors and bool((index == np.arange(sectors)).all())
-        cached = (bearings, None if identity else index)
-        if len(_SECTOR_MAPS) < 64:  # the bridge shares one bearings array per sensor layout
-            _SECTOR_MAPS[key] = cached
-    return d if cached[1] is None else d[cached[1]]
-
-
-_SECTOR_MAPS: dict[tuple[int, int], tuple[object, np.ndarray | None]] = {}
-
-
 class MissionClock:
     """Vehicle (mission) time: ``speedup`` × wall time since ``start()``."""
 
@@ -410,6 +387,7 @@ class Supervisor:
         self._pending_regained: list[int] = []
         self._tasks: set[asyncio.Task] = set()
         self.counters = {"commands_sent": 0, "commands_failed": 0, "command_attempts": 0}
+        self.scan_sources: dict[str, int] = {}  # scans the engine got, by telemetry source
         self.ticks = 0
         self.slots_scheduled = 0
         self.slots_on_time = 0
@@ -703,17 +681,19 @@ class Supervisor:
     async def _preflight(self, present: list[Slot]) -> None:
         if len(present) < 3:
             raise MissionError(f"only {len(present)} vehicle(s): the first three stations need 3")
-        rates = {
-            "LOCAL_POSITION_NED": 10.0,
-            "OBSTACLE_DISTANCE": self.mission.sensor.rate_hz,
-            "EXTENDED_SYS_STATE": 2.0,
-            "SYS_STATUS": 1.0,
-            # GPS-denied: unused, and decoding them for a whole fleet costs the links' time.
-            "GLOBAL_POSITION_INT": 0.0,
-            "GPS_RAW_INT": 0.0,
-        }
 
         async def ask(slot: Slot) -> None:
+            # The autopilot's own obstacle message: ArduPilot reports DISTANCE_SENSOR sectors
+            # (and refuses an OBSTACLE_DISTANCE interval); a companion's lidar sends at its own.
+            rates = {
+                "LOCAL_POSITION_NED": 10.0,
+                slot.vehicle.autopilot.obstacle_message: self.mission.sensor.rate_hz,
+                "EXTENDED_SYS_STATE": 2.0,
+                "SYS_STATUS": 1.0,
+                # GPS-denied: unused, and decoding them for a whole fleet costs the links' time.
+                "GLOBAL_POSITION_INT": 0.0,
+                "GPS_RAW_INT": 0.0,
+            }
             try:
                 await slot.vehicle.request_rates(rates)
             except (BridgeError, ValueError) as exc:  # the defaults may do: note and go on
@@ -1035,7 +1015,7 @@ class Supervisor:
         n = len(self.uavs)
         positions = np.zeros((n, 2))
         velocities = np.zeros((n, 2))
-        scan_uavs, scan_pos, scan_ranges = [], [], []
+        scan_uavs, scan_pos, scan_ranges, scan_localized = [], [], [], []
         phase = self.output.phase if self.output is not None else None
         sensor = self.mission.sensor
         for slot in self.uavs:
@@ -1054,7 +1034,11 @@ class Supervisor:
                 slot.last_scan_time = scan.receive_time
                 scan_uavs.append(i)
                 scan_pos.append(slot.position[:2])
-                scan_ranges.append(resample_scan(scan, sensor.sectors, sensor.max_range_m))
+                ranges, localized = engine_scan(scan, sensor.sectors, sensor.max_range_m)
+                scan_ranges.append(ranges)
+                scan_localized.append(localized)
+                source = getattr(scan, "source", "obstacle_distance")
+                self.scan_sources[source] = self.scan_sources.get(source, 0) + 1
         bad = ~np.isfinite(positions).all(axis=1)
         if bad.any():  # no position yet: the start point
             positions[bad] = self.start_positions[bad]
@@ -1069,6 +1053,7 @@ class Supervisor:
             self._pending_landed,
             self._pending_lost,
             self._pending_regained,
+            None if all(scan_localized) else np.array(scan_localized, dtype=bool),
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
         return inp
@@ -1378,6 +1363,8 @@ class Supervisor:
         summary = {
             "scenario": self.mission.name,
             "seed": None,  # a live run has none; gcs simulate's key, for the same schema
+            "sensing": "+".join(sorted(self.scan_sources)) or None,
+            "scans_by_source": dict(sorted(self.scan_sources.items())),
             "los3_fraction": cover["los3_fraction"],
             "localizable": cover["localizable"],
             "completion_time_s": round(cover_time, 2)

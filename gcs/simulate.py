@@ -3,6 +3,11 @@
 The vehicles use sim_vehicle's kinematics (velocity tracking bounded by a_max and v_max) and
 sim_vehicle's world for obstacle scans and wall contact, so this is the MAVLink demo minus the
 links. The engine sees only scans and positions, never the obstacles.
+
+Sensing: by default the scenario's ray scan (OBSTACLE_DISTANCE, 72 sectors of 5°). With
+``proximity_sectors = P`` the vehicles report as ArduPilot's proximity library does over
+DISTANCE_SENSOR: the least range in each of P wedges of 360°/P (``sim_vehicle.world.
+wedge_minima``), which the engine takes as the live ground station does (``gcs.scans``).
 """
 
 from __future__ import annotations
@@ -17,10 +22,11 @@ import shapely
 
 from sim_vehicle.dynamics import Limits, step_velocity_tracking
 from sim_vehicle.kernels import close_pairs
-from sim_vehicle.world import World
+from sim_vehicle.world import World, wedge_minima
 
 from . import metrics
 from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
+from .scans import sector_map
 from .scenario import Mission, mission_of
 
 DT = 0.1  # s: the law and setpoint rate, 10 Hz as over MAVLink
@@ -53,10 +59,13 @@ def simulate(
     uavs: int | None = None,
     mission: Mission | None = None,
     progress: Callable[[float, float], None] | None = None,
+    proximity_sectors: int | None = None,
 ) -> SimulationResult:
     """Run one deployment to completion (or the scenario's time limit).
 
     The wall time counts from the engine's creation, once its compiled kernels are loaded.
+    ``proximity_sectors``: report obstacles as that many proximity wedges (8: ArduPilot)
+    instead of the scenario's ray scan (see the module docstring).
     """
     mission = mission or mission_of(world)
     spec = world.spec
@@ -84,6 +93,18 @@ def simulate(
     engine = DeploymentEngine(mission, start)
     body = spec.vehicle.body_radius_m
     scan_every = max(1, round(1.0 / (spec.sensor.rate_hz * DT)))
+    proximity = None
+    if proximity_sectors is not None:
+        if not 1 <= proximity_sectors <= spec.sensor.sectors:
+            raise ValueError(
+                f"proximity_sectors {proximity_sectors}: must be 1..{spec.sensor.sectors}"
+            )
+        width = 2 * math.pi / proximity_sectors
+        proximity = sector_map(
+            np.arange(proximity_sectors) * width,
+            np.full(proximity_sectors, width),
+            mission.sensor.sectors,
+        )
     landing = np.zeros(n, dtype=bool)
     touchdown_at = np.full(n, np.nan)
     confirmed = np.zeros(n, dtype=bool)
@@ -106,7 +127,13 @@ def simulate(
         airborne = _AIRBORNE[engine.code] & ~confirmed
         if step % scan_every == 1 or scan_every == 1:
             scanning = np.nonzero(airborne & (pos[:, 2] > 0.05))[0]
-            engine.observe_scans(scanning, pos[scanning, :2], world.scan(pos[scanning, :2]))
+            ranges = world.scan(pos[scanning, :2])
+            localized = None
+            if proximity is not None:
+                wedges = wedge_minima(ranges, spec.sensor.increment_deg, proximity_sectors)
+                ranges = proximity.apply(wedges, spec.sensor.max_range_m)
+                localized = np.full(len(scanning), proximity.localized)
+            engine.observe_scans(scanning, pos[scanning, :2], ranges, localized)
         commands = engine.step(t, pos[:, :2], vel[:, :2], DT)
         landing[commands.land] = True
         steer = ~np.isnan(commands.velocity[:, 0]) & ~landing
@@ -166,6 +193,9 @@ def simulate(
     summary: dict[str, object] = {
         "scenario": spec.name,
         "seed": seed,
+        "sensing": (
+            "obstacle_distance" if proximity_sectors is None else f"proximity:{proximity_sectors}"
+        ),
         "los3_fraction": cover["los3_fraction"],
         "localizable": cover["localizable"],
         "completion_time_s": round(cover_time, 2) if cover_time is not None and reached else None,

@@ -26,6 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     seeds.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     seeds.add_argument("--seeds", metavar="A-B", type=_seed_range, help="sweep seeds A..B")
     parser.add_argument("--uavs", type=int, help="number of UAVs (default: the scenario's)")
+    parser.add_argument(
+        "--proximity-sectors",
+        metavar="P",
+        type=int,
+        help="report obstacles as P proximity wedges, the least range in each (8: ArduPilot's "
+        "DISTANCE_SENSOR sectors), not the scenario's ray scan",
+    )
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
     parser.add_argument("--out", metavar="DIR", type=Path, help="write figures to DIR")
     parser.add_argument(
@@ -48,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     world = load_world(args.scenario)  # validate before any work
     if args.seeds:
         return _sweep(args)
-    result = _simulate_with_progress(world, args.seed, args.uavs)
+    result = _simulate_with_progress(world, args.seed, args.uavs, args.proximity_sectors)
     summary = result.summary
     print(json.dumps(summary, indent=2))
     if args.json:
@@ -62,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if summary["completion_time_s"] is not None else 1
 
 
-def _simulate_with_progress(world, seed: int, uavs: int | None):
+def _simulate_with_progress(world, seed: int, uavs: int | None, proximity: int | None = None):
     from .simulate import simulate
 
     columns = (
@@ -74,14 +81,19 @@ def _simulate_with_progress(world, seed: int, uavs: int | None):
     with Progress(*columns, transient=True, disable=not sys.stderr.isatty()) as progress:
         task = progress.add_task("sim", total=world.spec.time_limit_s)
         return simulate(
-            world, seed=seed, uavs=uavs, progress=lambda t, _: progress.update(task, completed=t)
+            world,
+            seed=seed,
+            uavs=uavs,
+            progress=lambda t, _: progress.update(task, completed=t),
+            proximity_sectors=proximity,
         )
 
 
-def _one(scenario: str, seed: int, uavs: int | None) -> dict:
+def _one(scenario: str, seed: int, uavs: int | None, proximity: int | None = None) -> dict:
     from .simulate import simulate
 
-    return simulate(load_world(scenario), seed=seed, uavs=uavs).summary
+    world = load_world(scenario)
+    return simulate(world, seed=seed, uavs=uavs, proximity_sectors=proximity).summary
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -97,7 +109,10 @@ def _sweep(args: argparse.Namespace) -> int:
         ) as progress,
     ):
         task = progress.add_task("sweep", total=len(args.seeds))
-        futures = [pool.submit(_one, args.scenario, s, args.uavs) for s in args.seeds]
+        futures = [
+            pool.submit(_one, args.scenario, s, args.uavs, args.proximity_sectors)
+            for s in args.seeds
+        ]
         for future in futures:
             summaries.append(future.result())
             progress.advance(task)

@@ -640,3 +640,30 @@ def test_cells_of_is_the_clipped_floor(points):
         expect = np.floor((p[:, ::-1] - belief.origin[::-1]) / belief.resolution).astype(np.intp)
     expect = np.minimum(np.maximum(expect, 0), np.array(belief.shape) - 1)
     assert np.array_equal(belief.cells_of(p), expect)
+
+
+def test_coarse_scans_free_their_wedges_and_mark_no_walls():
+    """ArduPilot's 8 proximity sectors (the least range per 45° wedge): every cell they free is
+    in sight of the UAV, and no wall is drawn where the sector's obstacle is not known."""
+    from gcs.scans import sector_map
+    from sim_vehicle.world import wedge_minima
+
+    world, mission = load_scenario("small")
+    spots = np.array([[3.0, 10.0], [10.0, 6.0], [15.0, 15.0]])
+    wedges = wedge_minima(world.scan(spots), mission.sensor.increment_deg, 8)
+    width = 2 * np.pi / 8
+    mapping = sector_map(np.arange(8) * width, np.full(8, width), 72)
+    ranges = mapping.apply(wedges, mission.sensor.max_range_m)
+    belief = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    belief.integrate_scans(spots, ranges, np.zeros(len(spots), dtype=bool))
+    assert not belief.occupied.any() and not belief.surface.any()
+    cells = np.argwhere(belief.known_free)
+    assert len(cells) > 200
+    centres = belief.cell_centres(cells)
+    seen = np.zeros(len(cells), dtype=bool)
+    for spot in spots:
+        seen |= world.line_of_sight(np.broadcast_to(spot, centres.shape), centres)
+    assert seen.all()  # nothing freed that no UAV could see
+    placed = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    placed.integrate_scans(spots, ranges)  # the same ranges taken as localized hits ...
+    assert placed.occupied.sum() > 50  # ... would draw 45° arcs of wall

@@ -186,3 +186,29 @@ def test_preflight_progress_says_who_waits_for_what() -> None:
         "gcs run: preflight 10 s, 2 vehicle(s) waiting (110 s left): "
         "no LOCAL_POSITION_NED yet (sysid 1, 2); already armed (sysid 1)"
     )
+
+
+def test_coarse_proximity_scan_fills_each_wedge_with_its_minimum() -> None:
+    from gcs.scans import engine_scan
+
+    yaw = 12.0  # ArduPilot's body-frame sectors turned to NED: wedge k spans 45k + 12 ± 22.5°
+    b = np.radians(45.0 * np.arange(8) + yaw)
+    d = np.array([1.0, 2.0, np.inf, np.nan, 5.0, 6.0, 7.0, 8.5])
+    widths = np.full(8, math.radians(45.0))
+    coarse = ObstacleDistances(d, b, b, 12, 0.0, 20.0, 0, 0.0, "distance_sensor", widths)
+    ranges, localized = engine_scan(coarse, 72, 8.0)
+    assert not localized  # the hit is somewhere on a 45° arc: the map must not place it
+    assert ranges.shape == (72,)
+    # Engine sector j (5j ± 2.5°) takes the least wedge it overlaps; straddled edges the min.
+    assert ranges[0] == 1.0 and ranges[6] == 1.0  # 0°, 30°: wedge 0 (-10.5° .. 34.5°)
+    assert ranges[7] == 1.0  # 35° straddles wedges 0 and 1
+    assert ranges[8] == 2.0 and ranges[15] == 2.0  # 40° .. 75°: wedge 1
+    assert ranges[16] == 2.0  # 80° straddles 1 and 2 (nothing in range): the least
+    assert ranges[17] == 8.0  # 85°: wedge 2 alone, nothing within range → max range
+    assert np.isnan(ranges[25:35]).all()  # 125° .. 170°: wedge 3 unknown, and its edges
+    assert ranges[35] == 5.0  # 175°: wedge 4
+    assert ranges[69] == 8.0  # 345°: wedge 7 alone (8.5 m clipped to the range)
+    assert ranges[70] == 1.0 and ranges[71] == 1.0  # 350° straddles wedges 7 and 0; 355°: 0
+    fine = scan(np.linspace(0.5, 7.5, 72), np.arange(72) * 5)
+    fine_ranges, fine_localized = engine_scan(fine, 72, 8.0)
+    assert fine_localized and np.array_equal(fine_ranges, resample_scan(fine, 72, 8.0))
