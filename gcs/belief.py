@@ -11,7 +11,9 @@ are free and which hold an obstacle:
 
 Coarse scans (ArduPilot's 45° proximity sectors, resampled by ``gcs.scans``) free their wedges
 the same way but mark no hits: the sector's obstacle is somewhere on a 45° arc, not at any one
-bearing, so the wall's cells stay unknown.
+bearing, so the wall's cells stay unknown. With no surface drawn, a cell the range ends in may
+hold the wall in its far part: sight crosses such a cell only on its fine cells that were in
+range (a cell is open *whole* once all of it was, or a localized scan freed it).
 
 Both flags are sticky: the fire may move obstacles, but a static map is what the paper assumes.
 A cell can be both (its centre is free but a wall passes through it): it is a place that needs
@@ -85,6 +87,11 @@ class BeliefMap:
         self._close_reach = np.stack([dy[within], dx[within]], axis=1).astype(np.int64)
         self.fine = FINE_FACTOR
         self.surface = np.zeros((self.shape[0] * FINE_FACTOR, self.shape[1] * FINE_FACTOR), bool)
+        # Coarse scans draw no surfaces: a free cell is open to sight as a whole only when all
+        # of it was in range (``whole``), else only its fine cells that were (``open_fine``).
+        # Localized scans make every cell they free whole.
+        self.whole = np.zeros(self.shape, dtype=bool)
+        self.open_fine = np.zeros_like(self.surface)
         self.version = 0  # bumped whenever free/occupied change
         # Wall distance (in raster cells, capped), kept up to date as surfaces are marked.
         self._wall_step = 2  # fine cells per wall-distance raster cell
@@ -171,7 +178,9 @@ class BeliefMap:
         A range ≥ the sensor's maximum means nothing was seen in that sector. Where
         ``localized[m]`` is False (a coarse proximity scan, ``gcs.scans``) the ranges free
         space but mark no hit: the obstacle lies somewhere on the source wedge's arc, so its
-        cells stay unknown (opaque, not traversable) rather than become a phantom wall.
+        cells stay unknown (opaque, not traversable) rather than become a phantom wall. With
+        no surface to stop them, sight lines cross only what was in range: the free cells
+        the scan's range ends in are open to sight only on their fine cells within range.
         """
         positions = np.ascontiguousarray(positions, dtype=float).reshape(-1, 2)
         ranges = np.ascontiguousarray(ranges, dtype=float).reshape(len(positions), self.sectors)
@@ -182,9 +191,11 @@ class BeliefMap:
         localized = np.ascontiguousarray(localized, dtype=np.bool_).reshape(len(positions))
         changes = kernels.mark_scans(
             self.free,
+            self.whole,
             self.inside,
             self.occupied,
             self.surface,
+            self.open_fine,
             self.origin[0],
             self.origin[1],
             self.resolution,
@@ -226,7 +237,13 @@ class BeliefMap:
         """Freeze the current map for line-of-sight queries."""
         if self._solid is None or self._solid[0] != self.version:
             blocked = self.unknown | ~self.inside
+            # Free cells a coarse scan saw only part of: open only where it saw (open_fine).
+            partial = self.free & ~self.whole
+            if partial.any():
+                blocked = blocked | partial
             coarse = np.repeat(np.repeat(blocked, self.fine, axis=0), self.fine, axis=1)
+            if partial.any():
+                coarse &= ~self.open_fine
             solid = self.surface | coarse
             # Chessboard distance (fine cells) to solid: a safe step for marching sight lines.
             self._solid = (self.version, solid, kernels.chessboard_distance(solid))

@@ -14,11 +14,25 @@ from numba import njit
 
 
 @njit(cache=True)
+def _least_of_three(ranges: np.ndarray, m: int, rx: float, ry: float, inc: float) -> float:
+    """The least range of the sector of bearing atan2(rx, ry) and of both its neighbours (NaN
+    if one of them is unknown)."""
+    sectors = ranges.shape[1]
+    k = round(math.atan2(rx, ry) / inc) % sectors
+    r0, r1, r2 = ranges[m, k], ranges[m, (k + 1) % sectors], ranges[m, (k - 1) % sectors]
+    if math.isnan(r0) or math.isnan(r1) or math.isnan(r2):
+        return math.nan
+    return min(r0, r1, r2)
+
+
+@njit(cache=True)
 def mark_scans(
     free: np.ndarray,
+    whole: np.ndarray,
     inside: np.ndarray,
     occupied: np.ndarray,
     surface: np.ndarray,
+    open_fine: np.ndarray,
     origin_x: float,
     origin_y: float,
     resolution: float,
@@ -40,8 +54,16 @@ def mark_scans(
     and of both neighbouring sectors (minus 5 cm). The hit of each sector marks its cell
     occupied, and neighbouring hits closer than ``join_m`` are joined by a densely sampled
     segment on the fine surface raster. A NaN range (sector unknown) frees nothing and hits
-    nothing. A scan whose ``localized[m]`` is False (coarse proximity sectors) frees cells the
-    same way and hits nothing: its obstacle is somewhere on a wide arc, not at the sector.
+    nothing. A localized scan's free cell is ``whole`` too (open to sight but for surfaces).
+
+    A scan whose ``localized[m]`` is False (coarse proximity sectors) hits nothing: its
+    obstacle is somewhere on a wide arc, not at the sector. It frees cells the same way, but
+    with no surface drawn the part of a cell beyond the range may hold the wall: a cell is
+    ``whole`` only when all of it is in range (its centre half a cell diagonal nearer than
+    the range, far enough that the cell's bearings stay within the sector's neighbours; or
+    else every one of its fine raster cells), and of a cell freed but not whole only the fine
+    raster cells within range are marked ``open_fine`` (the sight raster keeps the rest
+    solid).
 
     ``wall_cells`` (``wall_distance_at_centres``) is kept up to date in place: a new surface
     sample can only bring the cell centres within ``wall_cap`` of it closer to a surface.
@@ -53,25 +75,53 @@ def mark_scans(
     changes = 0
     fine_res = resolution / fine
     samples = math.ceil(join_m / (0.2 * fine_res)) + 1
+    whole_margin = resolution * math.sqrt(0.5)  # half a cell diagonal
+    fine_margin = fine_res * math.sqrt(0.5)
+    # Beyond this a cell's bearings stay within its sector's neighbours (± one sector).
+    far_enough = whole_margin / math.sin(0.5 * inc)
     for m in range(positions.shape[0]):
         px, py = positions[m, 0], positions[m, 1]
         cx = math.floor((px - origin_x) / resolution)
         cy = math.floor((py - origin_y) / resolution)
+        coarse = not localized[m]
         for s in range(offsets.shape[0]):
             iy = cy + offsets[s, 0]
             ix = cx + offsets[s, 1]
-            if iy < 0 or ix < 0 or iy >= h or ix >= w or free[iy, ix] or not inside[iy, ix]:
+            if iy < 0 or ix < 0 or iy >= h or ix >= w or whole[iy, ix] or not inside[iy, ix]:
                 continue  # known already, or outside the area: never of use
             rx = origin_x + (ix + 0.5) * resolution - px
             ry = origin_y + (iy + 0.5) * resolution - py
             dist = math.hypot(rx, ry)
-            k = round(math.atan2(rx, ry) / inc) % sectors
-            r0, r1, r2 = ranges[m, k], ranges[m, (k + 1) % sectors], ranges[m, (k - 1) % sectors]
-            if math.isnan(r0) or math.isnan(r1) or math.isnan(r2):
-                continue  # an unknown sector vouches for nothing
-            if dist < min(r0, r1, r2) - 0.05:
+            least = _least_of_three(ranges, m, rx, ry, inc)
+            if not dist < least - 0.05:  # False for NaN: an unknown sector vouches for nothing
+                continue
+            # Far enough, the three sectors span the cell's bearings: its centre decides.
+            if not coarse or (dist > far_enough and dist < least - whole_margin):
+                whole[iy, ix] = True
+                if not free[iy, ix]:
+                    free[iy, ix] = True
+                changes += 1
+                continue
+            if not free[iy, ix]:
                 free[iy, ix] = True
                 changes += 1
+            # Else the fine raster cells of this cell that lie within range; all of them: whole.
+            closed = 0
+            for fy in range(iy * fine, (iy + 1) * fine):
+                for fx in range(ix * fine, (ix + 1) * fine):
+                    if open_fine[fy, fx]:
+                        continue
+                    frx = origin_x + (fx + 0.5) * fine_res - px
+                    fry = origin_y + (fy + 0.5) * fine_res - py
+                    if math.hypot(frx, fry) < _least_of_three(ranges, m, frx, fry, inc) - (
+                        fine_margin
+                    ):
+                        open_fine[fy, fx] = True
+                        changes += 1
+                    else:
+                        closed += 1
+            if closed == 0:
+                whole[iy, ix] = True
         if not localized[m]:
             continue
         for k in range(sectors):

@@ -25,7 +25,10 @@ a 45° arc at r, not at θ_j, and marking all nine 5° sectors would draw a phan
 sticky in the map, blocking sight lines and doorways it merely faced. The wall's cells stay
 unknown instead, which the map already treats as opaque and not traversable, and the law and
 the safety filter still brake for the range (``law.nearest_obstacle_points`` reads the ranges,
-not the hits). A 72-sector source gives exactly the ranges it gave before.
+not the hits). With no surface drawn, the belief map opens to sight only what was in range:
+a free cell the range ends in is open on its fine (5 cm) cells within range, not as a whole
+(``BeliefMap.integrate_scans``). A 72-sector source gives exactly the ranges it gave before,
+and the map exactly the cells.
 """
 
 from __future__ import annotations

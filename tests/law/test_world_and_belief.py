@@ -664,6 +664,15 @@ def test_coarse_scans_free_their_wedges_and_mark_no_walls():
     for spot in spots:
         seen |= world.line_of_sight(np.broadcast_to(spot, centres.shape), centres)
     assert seen.all()  # nothing freed that no UAV could see
+    # With no surfaces drawn, sight still never crosses an obstacle: only what was in range
+    # is open (cells the ranges end in, on their fine cells within range).
+    rng = np.random.default_rng(5)
+    pairs = rng.integers(0, len(centres), (4000, 2))
+    a, b = centres[pairs[:, 0]], centres[pairs[:, 1]]
+    believed = belief.line_of_sight(a, b)
+    assert believed.sum() > 1000
+    assert world.line_of_sight(a[believed], b[believed]).all()
+    assert (belief.free & ~belief.whole).any() and belief.open_fine.any()
     placed = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
     placed.integrate_scans(spots, ranges)  # the same ranges taken as localized hits ...
     assert placed.occupied.sum() > 50  # ... would draw 45° arcs of wall
