@@ -264,16 +264,21 @@ class Vehicle:
         """Ask for message rates (Hz) by message name; returns the method used per message.
 
         SET_MESSAGE_INTERVAL first; if the vehicle ignores it (UNSUPPORTED or no ACK) the rest
-        go by REQUEST_DATA_STREAM, one request per stream at the highest rate asked of it.
+        go by REQUEST_DATA_STREAM, one request per stream at the highest rate asked of any of
+        its messages, including those already set by SET_MESSAGE_INTERVAL: a stream asked 0 Hz
+        for one message (GLOBAL_POSITION_INT) must not stop another (LOCAL_POSITION_NED).
         """
         methods: dict[str, str] = {}
         streams: dict[int, float] = {}
+        asked: dict[int, float] = {}  # every stream's highest rate, whatever the method
         for name, rate_hz in rates.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
             if msg_id is None:
                 raise ValueError(f"vehicle {self.sysid}: unknown MAVLink message {name!r}")
             if not math.isfinite(rate_hz) or rate_hz < 0:
                 raise ValueError(f"vehicle {self.sysid}: rate {rate_hz!r} Hz for {name} invalid")
+            stream = DATA_STREAM_OF_MESSAGE.get(name, mavlink.MAV_DATA_STREAM_ALL)
+            asked[stream] = max(asked.get(stream, 0.0), rate_hz)
             if not self._interval_ignored:
                 interval_us = 1e6 / rate_hz if rate_hz > 0 else -1
                 try:
@@ -285,10 +290,10 @@ class Vehicle:
                 except CommandError as exc:
                     if exc.result in _INTERVAL_IGNORED:
                         self._interval_ignored = True
-            stream = DATA_STREAM_OF_MESSAGE.get(name, mavlink.MAV_DATA_STREAM_ALL)
             streams[stream] = max(streams.get(stream, 0.0), rate_hz)
             methods[name] = "REQUEST_DATA_STREAM"
-        for stream, rate_hz in streams.items():
+        for stream in streams:
+            rate_hz = asked[stream]
             self.send(
                 mavlink.MAVLink_request_data_stream_message(
                     self.sysid, AUTOPILOT_COMPONENT, stream, math.ceil(rate_hz), 1 if rate_hz else 0

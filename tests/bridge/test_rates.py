@@ -73,6 +73,35 @@ def test_fallback_to_request_data_stream(make_peer, answer) -> None:
     run(main())
 
 
+def test_a_fallback_stream_asked_off_keeps_what_another_message_needs(make_peer) -> None:
+    """LOCAL_POSITION_NED set by SET_MESSAGE_INTERVAL, then the vehicle stops answering: the
+    rest go by stream, and GLOBAL_POSITION_INT's 0 Hz must not stop the POSITION stream."""
+
+    async def main():
+        net, peer = await vehicle(make_peer, ARDUPILOT, results={INTERVAL: [0, None]})
+        rates = {"LOCAL_POSITION_NED": 10, "ATTITUDE": 5, "GLOBAL_POSITION_INT": 0}
+        try:
+            methods = await net.vehicles[1].request_rates(rates)
+            await until(lambda: len(peer.messages("REQUEST_DATA_STREAM")) == 2)
+        finally:
+            await net.close()
+        assert methods == {
+            "LOCAL_POSITION_NED": "SET_MESSAGE_INTERVAL",
+            "ATTITUDE": "REQUEST_DATA_STREAM",
+            "GLOBAL_POSITION_INT": "REQUEST_DATA_STREAM",
+        }
+        streams = {
+            m.req_stream_id: (m.req_message_rate, m.start_stop)
+            for m in peer.messages("REQUEST_DATA_STREAM")
+        }
+        assert streams == {
+            mavlink.MAV_DATA_STREAM_POSITION: (10, 1),  # not stopped: LOCAL_POSITION_NED is in it
+            mavlink.MAV_DATA_STREAM_EXTRA1: (5, 1),
+        }
+
+    run(main())
+
+
 def test_unknown_message_name_is_a_clear_error(make_peer) -> None:
     async def main():
         net, _ = await vehicle(make_peer, PX4)
