@@ -262,6 +262,7 @@ class DeploymentEngine:
         self._reachable_cache = np.zeros(self.belief.shape, dtype=bool)
         self._progress: dict[int, tuple[float, float]] = {}  # UAV → (best distance, since)
         self._returning_since: dict[int, float] = {}  # spare → when it was sent home
+        self._regained_spare = False  # a UAV came back to EXPLORE (see on_regained)
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -334,10 +335,15 @@ class DeploymentEngine:
         return list(self._first_three)
 
     def on_regained(self, uav: int, t: float) -> None:
-        """A lost vehicle answers again: it explores again (the caller lands it if it must)."""
+        """A lost vehicle answers again: it explores again (the caller lands it if it must).
+
+        Once the plan is complete no one explores: at the next tick it is a spare sent home,
+        as the plan's completion sent the others (else it would hover to the time limit).
+        """
         if self.phase[uav] is Phase.LOST:
             self._enter(uav, Phase.EXPLORE)
             self.log(t, "uav_regained", uav)
+            self._regained_spare = True
 
     def on_lost(self, uav: int, t: float) -> None:
         """The vehicle stopped answering: the law goes on without it, its site is re-planned."""
@@ -359,6 +365,9 @@ class DeploymentEngine:
             self._refresh(t, positions)
         elif self._planning is not None:  # not on top of a refresh: keep every tick short
             self._advance_plan(t, positions)
+        if self._regained_spare and self.plan_complete and self._planning is None:
+            self._regained_spare = False
+            self._send_spares_home(t, positions)
         airborne = np.nonzero(_AIRBORNE[self.code])[0]
         if airborne.size == 0:
             return commands

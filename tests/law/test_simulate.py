@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 
+import numpy as np
 import pytest
 
 from gcs.deployment import PLAN_STEPS_PER_TICK
@@ -198,3 +199,47 @@ def test_engine_warm_up_loads_every_kernel_a_deployment_uses():
     assert found["after"] == found["warmed"]
     used = {name: count for name, count in found["after"].items() if count}
     assert len(used) >= 10 and all(count == 1 for count in used.values()), used
+
+
+def test_a_uav_regained_after_the_plan_goes_home() -> None:
+    """Lost before the plan and back after it, a UAV is a spare: sent home, not left hovering
+    (exploring) until the time limit."""
+    from gcs.deployment import DeploymentEngine, Phase, warm_up
+    from gcs.scenario import mission_of
+    from sim_vehicle.dynamics import Limits, step_velocity_tracking
+    from sim_vehicle.world import load_world
+
+    world = load_world("small")
+    mission = mission_of(world)
+    spec = world.spec
+    start = world.start_positions(spec.uavs, np.random.default_rng(3))
+    warm_up(mission, start)
+    engine = DeploymentEngine(mission, start)
+    n = len(start)
+    pos = np.column_stack([start, np.full(n, spec.vehicle.takeoff_altitude_m)])
+    vel = np.zeros((n, 3))
+    v = spec.vehicle
+    limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+    victim = next(u for u in range(n) if u not in engine.first_three)
+    regained_at = None
+    for step in range(1, 900):
+        t = step * 0.1
+        if step % 2 == 1:
+            flying = np.nonzero(pos[:, 2] > 0.05)[0]
+            flying = flying[flying != victim] if regained_at is None else flying
+            engine.observe_scans(flying, pos[flying, :2], world.scan(pos[flying, :2]))
+        if step == 30:
+            engine.on_lost(victim, t)
+        if regained_at is None and engine.plan_complete:
+            engine.on_regained(victim, t)
+            regained_at = t
+        cmd = engine.step(t, pos[:, :2], vel[:, :2], 0.1)
+        v_cmd = np.zeros((n, 3))
+        steer = ~np.isnan(cmd.velocity[:, 0])
+        v_cmd[steer, :2] = cmd.velocity[steer]
+        pos, vel = step_velocity_tracking(pos, vel, v_cmd, 0.1, limits)
+        if regained_at is not None and engine.phase[victim] is not Phase.EXPLORE:
+            break
+    assert regained_at is not None, "the plan never completed"
+    assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
+    assert any(e.kind == "spare_return" and e.uav == victim for e in engine.events)
