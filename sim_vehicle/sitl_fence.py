@@ -23,7 +23,7 @@ the fence along each ray by bisection between 0 and 200 m, testing whether the m
 breached, so it finds *a* boundary crossing, not the nearest one: it steps over exclusion
 polygons narrower than the bisection's step at their range (the ``small`` scenario's 1.5 m
 pillar is usually missed) and reports the outline behind them. Its 8 sectors of 45° are
-coarse next to the 72 × 5° companion lidar of :mod:`sim_vehicle.companion`. The fence loads
+coarse next to the 72 × 5° companion lidar of :mod:`sim_vehicle.companion_lidar`. The fence loads
 only once the EKF has an origin.
 
 :class:`FenceUpload` is sans-IO (messages and wall time in, frames out) for one vehicle;
