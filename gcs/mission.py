@@ -91,6 +91,7 @@ ENGINE_NICENESS = 5
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
 PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
+NOT_NEEDED_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER  # preflight ignores their health
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
 STEERED = set(FLYING)
@@ -664,7 +665,8 @@ class Supervisor:
         status = self.sys_status.get(slot.sysid)
         if status is not None:
             enabled = status.onboard_control_sensors_enabled
-            unhealthy = enabled & ~status.onboard_control_sensors_health
+            # A swarm flies without RC: PX4 reports its receiver enabled and unhealthy then.
+            unhealthy = enabled & ~status.onboard_control_sensors_health & ~NOT_NEEDED_SENSORS
             if unhealthy:
                 problems.append(f"sensors unhealthy (SYS_STATUS bits {unhealthy:#x})")
             if 0 <= status.battery_remaining < self.fleet.min_battery_percent:

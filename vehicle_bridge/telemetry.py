@@ -74,8 +74,11 @@ POSITION_REQUIRED_FLAGS = (
     | mavlink.ESTIMATOR_POS_HORIZ_REL
     | mavlink.ESTIMATOR_PRED_POS_HORIZ_REL
 )
-# ... and none of these.
+# ... and none of these. PX4 (1.15 on, ekf_helper.cpp: const_pos_mode |= vehicle_at_rest) sets
+# CONST_POS_MODE in ESTIMATOR_STATUS whenever the vehicle rests, whatever it fuses: there it
+# says nothing about the position, and only ArduPilot's EKF_STATUS_REPORT counts it.
 POSITION_ERROR_FLAGS = mavlink.ESTIMATOR_CONST_POS_MODE | mavlink.ESTIMATOR_ACCEL_ERROR
+PX4_POSITION_ERROR_FLAGS = mavlink.ESTIMATOR_ACCEL_ERROR
 
 UNKNOWN_DISTANCE = 0xFFFF
 _SECTOR_COUNT = 72
@@ -100,11 +103,9 @@ LANDED_STATE_NAMES = {
 }
 
 
-def position_valid_from_flags(flags: int) -> bool:
+def position_valid_from_flags(flags: int, errors: int = POSITION_ERROR_FLAGS) -> bool:
     """Whether estimator flags report a usable horizontal position (see the constants above)."""
-    return (flags & POSITION_REQUIRED_FLAGS) == POSITION_REQUIRED_FLAGS and not (
-        flags & POSITION_ERROR_FLAGS
-    )
+    return (flags & POSITION_REQUIRED_FLAGS) == POSITION_REQUIRED_FLAGS and not (flags & errors)
 
 
 @dataclass(frozen=True, slots=True)
@@ -446,7 +447,10 @@ def on_estimator_flags(t: Telemetry, msg, now: float) -> None:
     flags = msg.flags
     if flags != t.estimator_flags:
         t.estimator_flags = flags
-        t.position_valid = position_valid_from_flags(flags)
+        px4 = msg.get_msgId() == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+        t.position_valid = position_valid_from_flags(
+            flags, PX4_POSITION_ERROR_FLAGS if px4 else POSITION_ERROR_FLAGS
+        )
 
 
 def on_obstacle_distance(t: Telemetry, msg, now: float) -> None:

@@ -46,15 +46,6 @@ DRIVER_TIMEOUT_S = 540.0
 HOME_TOLERANCE_M = 2.0  # GPS noise and the EKF's convergence at start
 AUTOPILOT_ID = {"px4": 12, "ardupilot": 3}  # MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA
 ENVIRONMENT = {"px4": "FIREFIELD_PX4_SITL", "ardupilot": "FIREFIELD_ARDUPILOT_SITL"}
-# gcs run's preflight problems with today's PX4 (see the README, "Real autopilots in SITL"):
-# PX4 reports ESTIMATOR_CONST_POS_MODE whenever the vehicle is at rest, and RC_RECEIVER
-# enabled and unhealthy without a manual control input.
-KNOWN_PX4_PREFLIGHT = (
-    "estimator reports no valid horizontal position",
-    "sensors unhealthy (SYS_STATUS bits 0x10000)",
-)
-
-
 # ----- without an autopilot build ------------------------------------------------------------
 FAKE_PX4 = """#!{python}
 # A stand-in for PX4's bin/px4: what gcs sitl starts, a PX4 heartbeat to 14540 + i (or 14549).
@@ -193,21 +184,6 @@ def _events(run: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _known_preflight_failure(output: str) -> list[str] | None:
-    """The problems of a PX4 preflight failure, if each is one of KNOWN_PX4_PREFLIGHT."""
-    if "preflight failed" not in output:
-        return None
-    lines = [line.strip() for line in output.splitlines() if line.strip().startswith("sysid ")]
-    problems = set()
-    for line in lines:
-        for problem in line.split(":", 1)[1].split(";"):
-            problem = problem.strip()
-            while problem.count(")") > problem.count("("):  # the end of "stopping (...)"
-                problem = problem[:-1]
-            problems.add(problem)
-    return sorted(problems) if problems and problems <= set(KNOWN_PX4_PREFLIGHT) else None
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_sitl_fleet_flown_by_gcs_run(autopilot: str, tmp_path: Path) -> None:
@@ -246,10 +222,6 @@ def test_sitl_fleet_flown_by_gcs_run(autopilot: str, tmp_path: Path) -> None:
     run = tmp_path / "run"
     output = result["run_output"]
     assert "Traceback" not in output, output[-4000:]
-    if autopilot == "px4" and result["run_exit_code"] == 2:
-        known = _known_preflight_failure(output)
-        if known is not None:
-            pytest.xfail(f"gcs run refuses PX4 at preflight (GCS problems, README): {known}")
     assert result["run_exit_code"] == 1, output[-4000:]
     assert "cover objective met" not in output, output[-4000:]
     events = _events(run)
