@@ -91,6 +91,9 @@ ENGINE_NICENESS = 5
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
 PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
+# The engine compiles its kernels on a machine's first run: about a minute here, several on a
+# machine a few times slower and busy. The vehicles wait on the floor meanwhile.
+ENGINE_START_S = 900.0
 NOT_NEEDED_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER  # preflight ignores their health
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
@@ -282,7 +285,15 @@ class EngineProcess:
             initializer=_engine_process_init,
             initargs=(mission, np.asarray(start, dtype=float), os.getpid()),
         )
-        self.first_three = self._pool.submit(_engine_first_three).result(timeout=120)
+        started = self._pool.submit(_engine_first_three)
+        try:
+            self.first_three = started.result(timeout=ENGINE_START_S)
+        except Exception as exc:  # a dead engine process, or one that never got going
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            what = "did not start" if isinstance(exc, TimeoutError) else "failed to start"
+            raise MissionError(
+                f"the deployment engine {what} within {ENGINE_START_S:g} s: {exc!r}"
+            ) from None
 
     async def tick(self, inp: TickInput) -> TickOutput:
         return await asyncio.wrap_future(self._pool.submit(_engine_tick, inp))
@@ -739,6 +750,10 @@ class Supervisor:
         self.uavs = ready
         start = np.array([s.position[:2] for s in ready])
         self.start_positions = start
+        self.say(
+            "gcs run: starting the deployment engine (on a machine's first run it compiles its "
+            "kernels: a minute or more)"
+        )
         loop = asyncio.get_running_loop()  # starting a process takes a second: off the loop
         self.engine = await loop.run_in_executor(None, EngineProcess, self.mission, start)
         for uav in self.engine.first_three:
