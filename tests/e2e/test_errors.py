@@ -44,7 +44,7 @@ def edited(**changes: object) -> dict:
 @pytest.mark.parametrize(
     ("doc", "field", "words"),
     [
-        (edited(uwb=KeyError), "uwb", "Field required"),
+        (edited(vehicles=KeyError), "vehicles", "Field required"),  # uwb is optional now
         (edited(vehicles__1__sysid="two"), "vehicles.1.sysid", "valid integer"),
         (edited(vehicles__0__url="udpin:127.0.0.1:port"), "vehicles.0.url", "not an integer"),
         (edited(vehicles__2__url="carrier-pigeon:x"), "vehicles.2.url", "unknown scheme"),
@@ -60,7 +60,7 @@ def edited(**changes: object) -> dict:
         ),
     ],
     ids=[
-        "missing-uwb",
+        "missing-vehicles",
         "sysid-type",
         "url-port",
         "url-scheme",
