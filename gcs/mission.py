@@ -302,13 +302,26 @@ class EngineProcess:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _id_ranges(ids: list[int]) -> str:
+    """``[1, 2, 3, 5]`` → ``"1–3, 5"``."""
+    parts: list[str] = []
+    for k, i in enumerate(ids):
+        if k and i == ids[k - 1] + 1:
+            continue
+        j = k
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        parts.append(str(i) if j == k else f"{i}–{ids[j]}")
+    return ", ".join(parts)
+
+
 def _preflight_progress(failing: dict[int, list[str]], waited: float, left: float) -> str:
     """One line: which vehicles still wait, grouped by what they wait for."""
     waiting: dict[str, list[int]] = {}
     for sysid, problems in sorted(failing.items()):
         for problem in problems:
             waiting.setdefault(problem, []).append(sysid)
-    parts = [f"{problem} (sysid {', '.join(map(str, ids))})" for problem, ids in waiting.items()]
+    parts = [f"{problem} (sysid {_id_ranges(ids)})" for problem, ids in waiting.items()]
     return (
         f"gcs run: preflight {waited:.0f} s, {len(failing)} vehicle(s) waiting "
         f"({left:.0f} s left): " + "; ".join(parts)
@@ -673,6 +686,8 @@ class Supervisor:
             problems.append("estimator reports no valid horizontal position")
         elif t.estimator_flags is None and v.flavor == "ardupilot":
             problems.append("no EKF_STATUS_REPORT yet")
+        if not t.obstacle_sources:  # no eyes: it would fly blind and the map would stay empty
+            problems.append(f"no obstacle ranges heard: {v.autopilot.obstacle_setup_hint}")
         status = self.sys_status.get(slot.sysid)
         if status is not None:
             enabled = status.onboard_control_sensors_enabled
@@ -730,7 +745,17 @@ class Supervisor:
             self.log_event(
                 "gcs", "preflight", slot.sysid, ok=not problems[slot.sysid],
                 problems=problems[slot.sysid], flavor=slot.vehicle.flavor,
+                obstacle_sources=sorted(slot.vehicle.telemetry.obstacle_sources),
             )  # fmt: skip
+        heard: dict[str, list[int]] = {}
+        for slot in present:
+            for source in sorted(slot.vehicle.telemetry.obstacle_sources):
+                heard.setdefault(source, []).append(slot.sysid)
+        if heard:
+            self.say(
+                "gcs run: obstacle ranges from "
+                + "; ".join(f"{src} (sysid {_id_ranges(ids)})" for src, ids in heard.items())
+            )
         if failing:
             lines = "\n".join(f"  sysid {k}: {'; '.join(p)}" for k, p in failing.items())
             message = f"preflight failed for {len(failing)} vehicle(s):\n{lines}"

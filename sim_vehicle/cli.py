@@ -82,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--uwb", metavar="pty|tcp:PORT", help="serve a simulated UWB console (NLink) on a pty/TCP"
     )
+    p.add_argument(
+        "--no-obstacle-sensor",
+        action="store_true",
+        help="the autopilot reports no obstacle ranges (ArduPilot without PRX1_TYPE, PX4 "
+        "without collision prevention); --companion-lidar may still supply them",
+    )
     p.add_argument("--uwb-rate", type=float, default=20.0, help="tag report rate, Hz (default 20)")
     p.add_argument(
         "--uwb-base-rate", type=float, default=5.0, help="vehicle node report rate, Hz (default 5)"
@@ -186,6 +192,7 @@ class SimVehicleApp:
             physics_hz=args.physics_hz,
             drift_sigma=args.drift,
             companion_compid=args.companion_lidar,
+            obstacle_sensor=not args.no_obstacle_sensor,
         )
         self.urls = vehicle_urls(args)
         faults = Faults(args.loss, args.latency / 1000.0, args.speedup, args.seed)

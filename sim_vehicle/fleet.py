@@ -104,6 +104,7 @@ class Fleet:
         physics_hz: float = 50.0,
         drift_sigma: float = 0.0,
         companion_compid: int | None = None,
+        obstacle_sensor: bool = True,
     ) -> None:
         if not 1 <= count <= 254:
             raise ValueError(f"count {count}: one MAVLink network holds 1..254 vehicles")
@@ -146,7 +147,7 @@ class Fleet:
             vehicle = vehicle_class(self, i, i + 1, key)
             self.ekf_ready_at[i] = getattr(vehicle, "ekf_ready_at", 0.0)
             self.vehicles.append(vehicle)
-        self._init_streams(vehicle_class)
+        self._init_streams(vehicle_class, obstacle_sensor)
         self._scan_cache = np.full((n, self.spec.sensor.sectors), np.nan)
         self._scan_pos = np.full((n, 2), np.nan)
         self.companions: Companions | None = None
@@ -164,9 +165,11 @@ class Fleet:
             return self.world.start_positions(count, self.rng, spacing=tight)
 
     # ----- telemetry streams ------------------------------------------------------------------
-    def _init_streams(self, vehicle_class: type[Vehicle]) -> None:
+    def _init_streams(self, vehicle_class: type[Vehicle], obstacle_sensor: bool) -> None:
         rates = dict(vehicle_class.streams)
         rates[vehicle_class.obstacle_stream] = self.spec.sensor.rate_hz
+        if not obstacle_sensor:  # ArduPilot without PRX1_TYPE, PX4 without collision prevention
+            del rates[vehicle_class.obstacle_stream]
         self.stream_ids = sorted(rates)
         self._stream_row = {msgid: k for k, msgid in enumerate(self.stream_ids)}
         default = np.array(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -169,4 +170,29 @@ def test_unreachable_uwb_console(tmp_path: Path) -> None:
     assert result.returncode == 2, result.stdout + result.stderr
     assert "uwb: cannot open UWB port" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr + result.stdout
+    assert all(not v["armed"] for v in stats["vehicles"])
+
+
+@pytest.mark.parametrize(
+    ("flavor", "fix"),
+    [("px4", "enable collision prevention (CP_DIST > 0"), ("ardupilot", "PRX1_TYPE")],
+)
+def test_vehicle_without_obstacle_ranges_fails_preflight(
+    tmp_path: Path, flavor: str, fix: str
+) -> None:
+    """No eyes, no flight: the error names what to set up on that autopilot."""
+    sim = Sim(tmp_path / "sim", "--flavor", flavor, "--no-obstacle-sensor", count=3)
+    try:
+        fleet = sim.write_fleet(tmp_path / "fleet.yaml", timeouts={"preflight_s": 45})
+        result = run_gcs("run", "--fleet", fleet, "--out", tmp_path / "run", timeout=120)
+    finally:
+        stats = sim.stop()
+    out = result.stdout + result.stderr
+    assert result.returncode == 2, out
+    assert "preflight failed for 3 vehicle(s)" in result.stderr, out
+    assert "no obstacle ranges heard: " in result.stderr and fix in result.stderr, out
+    assert "Traceback" not in out
+    events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").open()]
+    preflight = [e for e in events if e["event"] == "preflight"]
+    assert len(preflight) == 3 and all(e["obstacle_sources"] == [] for e in preflight)
     assert all(not v["armed"] for v in stats["vehicles"])

@@ -243,3 +243,34 @@ def test_a_uav_regained_after_the_plan_goes_home() -> None:
     assert regained_at is not None, "the plan never completed"
     assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
     assert any(e.kind == "spare_return" and e.uav == victim for e in engine.events)
+
+
+def test_no_sensing_never_completes_exploration_or_cover() -> None:
+    """UAVs that send no obstacle ranges leave the belief map empty: the engine explores on
+    (an empty map is no explored floor) and never claims the cover."""
+    from gcs.deployment import DeploymentEngine, warm_up
+    from gcs.scenario import mission_of
+    from sim_vehicle.dynamics import Limits, step_velocity_tracking
+    from sim_vehicle.world import load_world
+
+    world = load_world("small")
+    mission = mission_of(world)
+    spec = world.spec
+    start = world.start_positions(spec.uavs, np.random.default_rng(4))
+    warm_up(mission, start)
+    engine = DeploymentEngine(mission, start)
+    n = len(start)
+    pos = np.column_stack([start, np.full(n, spec.vehicle.takeoff_altitude_m)])
+    vel = np.zeros((n, 3))
+    v = spec.vehicle
+    limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+    for step in range(1, 601):  # 60 s, no observe_scans call: the sensors are off
+        cmd = engine.step(step * 0.1, pos[:, :2], vel[:, :2], 0.1)
+        v_cmd = np.zeros((n, 3))
+        steer = ~np.isnan(cmd.velocity[:, 0])
+        v_cmd[steer, :2] = cmd.velocity[steer]
+        pos, vel = step_velocity_tracking(pos, vel, v_cmd, 0.1, limits)
+    kinds = {e.kind for e in engine.events}
+    assert not engine.belief.known_free.any()
+    assert not engine.exploration_done and not engine.plan_complete
+    assert not kinds & {"exploration_complete", "cover_complete"}, kinds

@@ -178,13 +178,18 @@ def test_preflight_progress_says_who_waits_for_what() -> None:
     from gcs.mission import _preflight_progress
 
     line = _preflight_progress(
-        {2: ["no LOCAL_POSITION_NED yet"], 1: ["no LOCAL_POSITION_NED yet", "already armed"]},
+        {
+            2: ["no LOCAL_POSITION_NED yet"],
+            1: ["no LOCAL_POSITION_NED yet", "already armed"],
+            3: ["no LOCAL_POSITION_NED yet"],
+            5: ["no LOCAL_POSITION_NED yet"],
+        },
         10.2,
         109.8,
     )
     assert line == (
-        "gcs run: preflight 10 s, 2 vehicle(s) waiting (110 s left): "
-        "no LOCAL_POSITION_NED yet (sysid 1, 2); already armed (sysid 1)"
+        "gcs run: preflight 10 s, 4 vehicle(s) waiting (110 s left): "
+        "no LOCAL_POSITION_NED yet (sysid 1–3, 5); already armed (sysid 1)"
     )
 
 

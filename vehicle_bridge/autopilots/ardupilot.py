@@ -74,6 +74,11 @@ class ArduPilot(Autopilot):
     # AP_Proximity never sends OBSTACLE_DISTANCE: its sectors go out as DISTANCE_SENSOR
     # (GCS_MAVLINK::send_proximity), all of them at the DISTANCE_SENSOR rate.
     obstacle_message: ClassVar[str] = "DISTANCE_SENSOR"
+    obstacle_setup_hint: ClassVar[str] = (
+        "configure a proximity sensor (PRX1_TYPE; in SITL 10 measures to the polygon fence: "
+        "`python -m sim_vehicle.companion --upload-fence`), or run a companion lidar sending "
+        "OBSTACLE_DISTANCE (`python -m sim_vehicle.companion`)"
+    )
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         return COPTER_MODES.get(custom_mode, f"MODE_{custom_mode}")

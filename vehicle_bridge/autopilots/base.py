@@ -36,6 +36,11 @@ class Autopilot:
     takeoff_altitude_fraction: ClassVar[float] = 0.9
     #: The message the autopilot itself reports obstacle ranges in (the one to ask a rate of).
     obstacle_message: ClassVar[str] = "OBSTACLE_DISTANCE"
+    #: What to set up when no obstacle ranges arrive (said by a failed preflight).
+    obstacle_setup_hint: ClassVar[str] = (
+        "stream OBSTACLE_DISTANCE or DISTANCE_SENSOR from the autopilot, or run a companion "
+        "lidar (component 196 or 158) sending OBSTACLE_DISTANCE"
+    )
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         """Human-readable mode name of a HEARTBEAT."""

@@ -66,6 +66,10 @@ def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
 class PX4(Autopilot):
     flavor: ClassVar[str] = "px4"
     min_setpoint_rate_hz: ClassVar[float] = 4.0  # twice PX4's documented 2 Hz minimum
+    obstacle_setup_hint: ClassVar[str] = (
+        "enable collision prevention (CP_DIST > 0 with a distance sensor) so PX4 streams "
+        "OBSTACLE_DISTANCE, or run a companion lidar sending it (`python -m sim_vehicle.companion`)"
+    )
     offboard_warmup_s: ClassVar[float] = 0.5  # stream this long before asking for OFFBOARD
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
