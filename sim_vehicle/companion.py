@@ -1,4 +1,4 @@
-"""A companion simulator for vehicles simulated elsewhere (ArduPilot SITL now, PX4 SITL later).
+"""A companion simulator for vehicles simulated elsewhere: ArduPilot SITL and PX4 SITL (SIH).
 
 Real SITL simulates the airframe but not the floor: it has no walls to see and no UWB radio.
 This program attaches to each vehicle's companion port, follows the position and attitude the
@@ -84,6 +84,12 @@ M = mavlink
 DEFAULT_COMPID = M.MAV_COMP_ID_OBSTACLE_AVOIDANCE  # 196
 AUTOPILOT_COMPID = 1
 ARDUPILOT_COMPANION_TEMPLATE = "tcp:127.0.0.1:{5762+10*i}"  # SITL instance i's SERIAL1
+# PX4 SITL instance i's onboard payload link (px4-rc.mavlink: `mavlink start -u 14280+i -r 4000
+# -f -m onboard -o 14030+i`): forwarding on, so the companion's broadcasts reach the ground
+# station's link (14540+i). Its truth: SIH's display link (`-u 19450+i -m custom -o 19410+i`),
+# HIL_STATE_QUATERNION at 25 Hz.
+PX4_COMPANION_TEMPLATE = "udpin:127.0.0.1:{14030+i}"
+PX4_TRUTH_TEMPLATE = "udpin:127.0.0.1:{19410+i}"
 UINT16_MAX = 65535
 HEARTBEAT_PERIOD_S = 1.0
 STREAM_INTERVAL_S = 0.1  # asked of the autopilot for each truth message (10 Hz)
@@ -115,9 +121,9 @@ class VehicleTrack:
     yaw: float = 0.0
     height_m: float = 0.0
     armed: bool = False
-    position_source: str | None = None  # "SIMSTATE" or "GLOBAL_POSITION_INT"
+    position_source: str | None = None  # "SIMSTATE", "HIL_STATE_QUATERNION", "GLOBAL_POSITION_INT"
     position_time: float = -math.inf
-    simstate_time: float = -math.inf
+    truth_time: float = -math.inf  # last SIMSTATE or HIL_STATE_QUATERNION
     heartbeat_time: float = -math.inf
     received: dict[int, float] = field(default_factory=dict)  # msgid -> last time
     requests: dict[int, tuple[float, int]] = field(default_factory=dict)  # msgid -> (t, count)
@@ -134,6 +140,12 @@ class VehicleTrack:
 
     def on_floor(self) -> bool:
         return self.height_m <= ON_FLOOR_M
+
+
+def quaternion_yaw(q: Sequence[float]) -> float:
+    """Yaw (rad, clockwise from north) of a body-to-NED quaternion (w, x, y, z)."""
+    w, x, y, z = (float(c) for c in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def obstacle_distance_cm(ranges_m: np.ndarray, sensor: SensorSpec) -> np.ndarray:
@@ -224,18 +236,23 @@ class CompanionCore:
             if msg.lat != 0 or msg.lng != 0:
                 self._place(track, msg.lat, msg.lng, t, "SIMSTATE")
                 track.yaw = float(msg.yaw)
-                track.simstate_time = t
+                track.truth_time = t
+        elif msgid == M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:  # PX4 SIH's truth
+            if msg.lat != 0 or msg.lon != 0:
+                self._place(track, msg.lat, msg.lon, t, "HIL_STATE_QUATERNION")
+                track.yaw = quaternion_yaw(msg.attitude_quaternion)
+                track.truth_time = t
         elif msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             track.height_m = msg.relative_alt * 1e-3
             # lat = lon = 0: the autopilot has no position yet (EKF warming up).
-            if not self._simstate_fresh(track, t) and (msg.lat != 0 or msg.lon != 0):
+            if not self._truth_fresh(track, t) and (msg.lat != 0 or msg.lon != 0):
                 self._place(track, msg.lat, msg.lon, t, "GLOBAL_POSITION_INT")
-        elif msgid == M.MAVLINK_MSG_ID_ATTITUDE and not self._simstate_fresh(track, t):
+        elif msgid == M.MAVLINK_MSG_ID_ATTITUDE and not self._truth_fresh(track, t):
             track.yaw = float(msg.yaw)
 
     @staticmethod
-    def _simstate_fresh(track: VehicleTrack, t: float) -> bool:
-        return t - track.simstate_time < POSITION_FRESH_S
+    def _truth_fresh(track: VehicleTrack, t: float) -> bool:
+        return t - track.truth_time < POSITION_FRESH_S
 
     @staticmethod
     def _place(track: VehicleTrack, lat_e7: int, lon_e7: int, t: float, source: str) -> None:
@@ -422,6 +439,19 @@ def load_fleet(path: Path) -> FleetInput:
     return FleetInput(path, doc, world, vehicles, gcs_urls, speedup, key)
 
 
+def default_templates(fleet: FleetInput) -> tuple[str, str | None]:
+    """The companion and truth ports of the SITL behind the fleet's ground-station URLs."""
+    schemes = {str(url).split(":", 1)[0] for url in fleet.gcs_urls}
+    if schemes == {"tcp"}:
+        return ARDUPILOT_COMPANION_TEMPLATE, None
+    if schemes and all(s.startswith("udp") for s in schemes):
+        return PX4_COMPANION_TEMPLATE, PX4_TRUTH_TEMPLATE
+    raise ValueError(
+        f"cannot tell the companion ports from the fleet's URLs (schemes {sorted(schemes)}): "
+        "give --url-template"
+    )
+
+
 def companion_urls(template: str, count: int) -> list[LinkUrl]:
     """Vehicle i's companion URL (i in fleet-file order); several may share one link."""
     return [expand_template(template, i) for i in range(count)]
@@ -444,15 +474,20 @@ class CompanionApp:
             fleet.world, fleet.vehicles, compid=args.compid, key=fleet.key,
             lidar=not args.no_lidar,
         )  # fmt: skip
-        self.urls = companion_urls(args.url_template, len(fleet.vehicles))
+        template, truth = default_templates(fleet) if not args.url_template else (None, None)
+        template = args.url_template or template
+        truth = args.truth_url_template or truth
+        self.urls = companion_urls(template, len(fleet.vehicles))
         self.links: dict[LinkUrl, Link] = {}
         self.link_of: dict[int, Link] = {}
         for (sysid, _), url in zip(fleet.vehicles, self.urls, strict=True):
-            if url not in self.links:
-                link = make_link(url, Faults(), None)
-                link.on_message = self._on_message
-                self.links[url] = link
-            self.link_of[sysid] = self.links[url]
+            self.link_of[sysid] = self._link(url)
+        # Truth-only links: read, never written to.
+        self.truth_urls = companion_urls(truth, len(fleet.vehicles)) if truth else []
+        for url in self.truth_urls:
+            if url in self.links:
+                raise ValueError(f"truth link {url} is also a companion link")
+            self._link(url)
         self.engine: ConsoleEngine | None = None
         self.endpoint = None
         if args.uwb:
@@ -468,6 +503,13 @@ class CompanionApp:
     def now(self) -> float:
         """The vehicles' simulated time (s) since start: wall time × the fleet's speed-up."""
         return (self._loop.time() - self._t0) * self.fleet.speedup
+
+    def _link(self, url: LinkUrl) -> Link:
+        if url not in self.links:
+            link = make_link(url, Faults(), None)
+            link.on_message = self._on_message
+            self.links[url] = link
+        return self.links[url]
 
     def _on_message(self, link: Link, msgs: list[mavlink.MAVLink_message]) -> None:
         t = self.now()
@@ -568,8 +610,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", type=Path, required=True, help="fleet file (gcs sitl --write-fleet)")
     p.add_argument(
         "--url-template",
-        default=ARDUPILOT_COMPANION_TEMPLATE,
-        help="companion link of vehicle i (fleet-file order); default %(default)s (SITL SERIAL1)",
+        help="companion link of vehicle i (fleet-file order); default from the fleet's ground "
+        f"station URLs: tcp (ArduPilot SITL) {ARDUPILOT_COMPANION_TEMPLATE} (SERIAL1), udp "
+        f"(PX4 SITL) {PX4_COMPANION_TEMPLATE} (the onboard payload link)",
+    )
+    p.add_argument(
+        "--truth-url-template",
+        help="a link of vehicle i that only carries the simulator's truth; default for PX4 "
+        f"SITL {PX4_TRUTH_TEMPLATE} (SIH's HIL_STATE_QUATERNION), none for ArduPilot (its "
+        "SIMSTATE comes on the companion link)",
     )
     p.add_argument(
         "--compid", type=int, default=DEFAULT_COMPID, help="companion component id (default 196)"
@@ -609,7 +658,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.upload_fence:
             from sim_vehicle.sitl_fence import upload_fleet_fences
 
-            urls = companion_urls(args.url_template, len(fleet.vehicles))
+            template = args.url_template or ARDUPILOT_COMPANION_TEMPLATE  # the fence: ArduPilot
+            urls = companion_urls(template, len(fleet.vehicles))
             knock = [_tcp_server(u) for u in fleet.gcs_urls]
             return asyncio.run(
                 upload_fleet_fences(
@@ -619,10 +669,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
             )  # fmt: skip
         app = CompanionApp(fleet, args)
-    except (FleetFileError, ScenarioError, UrlError, SigningKeyError, ValueError) as exc:
-        print(f"companion: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # e.g. the UWB console's TCP port is taken
+    # OSError: e.g. the UWB console's TCP port is taken
+    except (FleetFileError, ScenarioError, UrlError, SigningKeyError, ValueError, OSError) as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return 2
     try:

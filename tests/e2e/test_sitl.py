@@ -4,15 +4,17 @@ Each test runs only where its build is named: FIREFIELD_PX4_SITL (the ``bin/px4`
 ``px4_sitl_default`` build) or FIREFIELD_ARDUPILOT_SITL (``build/sitl/bin/arducopter``).
 SITL binds on every interface, so everything runs in a private network namespace with only
 loopback (``unshare -n``): this file, run as a script, is the driver inside it. It starts
-``gcs sitl``, listens to every vehicle once, runs ``gcs run --exit-when-deployed --time-limit
-60``, stops ``gcs sitl`` with SIGTERM and looks for autopilot processes left behind, then
-writes what it saw to ``result.json`` for the test to judge.
+``gcs sitl``, listens to every vehicle once, starts the companion simulator, runs ``gcs run
+--exit-when-deployed`` (with a time limit), stops the companion and ``gcs sitl`` with SIGTERM
+and looks for autopilot processes left behind, then writes what it saw to ``result.json`` for
+the test to judge. Eight vehicles on ``small``, the scenario's fleet: PX4 SIH and ArduCopter.
 
-These autopilots give the GCS no obstacle scans yet (neither SIH nor ArduPilot's default SITL
-has a proximity sensor), so the law cannot meet the cover objective: the run is expected to
-end by its time limit with exit 1, the launched vehicles having taken off, flown under
-velocity control and landed, every vehicle disarmed on the ground. Four vehicles, as the
-first three stay on the ground as the first stations: the fourth is the one that flies.
+Neither SIH nor ArduPilot's default SITL sees walls or carries UWB: the driver runs the
+companion simulator (``python -m sim_vehicle.companion``) beside them, a lidar sending
+OBSTACLE_DISTANCE from component 196 over each vehicle's companion port (ArduPilot SERIAL1,
+PX4's gimbal link) and the UWB console. The deployment must then end as with sim_vehicle:
+exit 0 "deployed", the 3-LOS cover complete on the scenario's ground truth, localisable, every
+vehicle disarmed on the ground, no command failed.
 
 Without a build, a stand-in ``px4`` that only sends heartbeats checks what ``gcs sitl --px4``
 starts and how it waits and stops (on loopback, skipped if PX4's ports are taken).
@@ -38,11 +40,10 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.util import REPO_ROOT, module_command, subprocess_env
+from tests.util import REPO_ROOT, module_command, subprocess_env, terminate
 
-COUNT = 4
-TIME_LIMIT_S = 60.0
-DRIVER_TIMEOUT_S = 540.0
+TIME_LIMIT_S = {"small": 400.0}  # simulated s (SITL runs in real time)
+DRIVER_TIMEOUT_S = {"small": 1200.0}
 HOME_TOLERANCE_M = 2.0  # GPS noise and the EKF's convergence at start
 AUTOPILOT_ID = {"px4": 12, "ardupilot": 3}  # MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_ARDUPILOTMEGA
 ENVIRONMENT = {"px4": "FIREFIELD_PX4_SITL", "ardupilot": "FIREFIELD_ARDUPILOT_SITL"}
@@ -159,10 +160,13 @@ def _require_unshare() -> None:
         pytest.skip("unshare -n is not permitted here: SITL needs a private network namespace")
 
 
-def _run_driver(autopilot: str, binary: Path, out: Path) -> dict[str, Any]:
+def _run_driver(
+    autopilot: str, binary: Path, out: Path, count: int, scenario: str
+) -> dict[str, Any]:
     driver = [
         sys.executable, str(Path(__file__).resolve()), "--autopilot", autopilot,
-        "--binary", str(binary), "--out", str(out),
+        "--binary", str(binary), "--out", str(out), "--count", str(count),
+        "--scenario", scenario,
     ]  # fmt: skip
     command = ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *driver]
     log = out / "driver.log"
@@ -170,7 +174,7 @@ def _run_driver(autopilot: str, binary: Path, out: Path) -> dict[str, Any]:
     with log.open("w") as fh:
         done = subprocess.run(
             command, cwd=REPO_ROOT, env=subprocess_env(), stdin=subprocess.DEVNULL,
-            stdout=fh, stderr=subprocess.STDOUT, timeout=DRIVER_TIMEOUT_S,
+            stdout=fh, stderr=subprocess.STDOUT, timeout=DRIVER_TIMEOUT_S[scenario],
         )  # fmt: skip
     result_path = out / "result.json"
     assert done.returncode == 0 and result_path.exists(), log.read_text()[-4000:]
@@ -185,26 +189,33 @@ def _events(run: Path) -> list[dict[str, Any]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_sitl_fleet_flown_by_gcs_run(autopilot: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("autopilot", "count", "scenario"),
+    # `small` takes 7 stations (gcs simulate --uavs 8: los3 1.0; with 5 UAVs 0.83), highrise
+    # ~65 (of 78 UAVs; 8 cover 24 %): eight instances, the scenario's own fleet size.
+    [("px4", 8, "small"), ("ardupilot", 8, "small")],
+)
+def test_sitl_fleet_deployed_by_gcs_run(
+    autopilot: str, count: int, scenario: str, tmp_path: Path
+) -> None:
     from gcs.sitl import start_points
     from sim_vehicle.fleet import geodetic
     from sim_vehicle.world import load_world
 
     binary = _binary(autopilot)
     _require_unshare()
-    result = _run_driver(autopilot, binary, tmp_path)
+    result = _run_driver(autopilot, binary, tmp_path, count, scenario)
     sitl_output = result["sitl_output"]
 
     # gcs sitl: the fleet file, every vehicle heard on its URL at its home, a clean stop.
     assert result["fleet"] is not None, sitl_output
     fleet = result["fleet"]
     vehicles = fleet["vehicles"]
-    assert [v["sysid"] for v in vehicles] == list(range(1, COUNT + 1))
+    assert [v["sysid"] for v in vehicles] == list(range(1, count + 1))
     urls = {"px4": "udpin:127.0.0.1:{}", "ardupilot": "tcp:127.0.0.1:{}"}[autopilot]
-    ports = [14540 + i if autopilot == "px4" else 5760 + 10 * i for i in range(COUNT)]
+    ports = [14540 + i if autopilot == "px4" else 5760 + 10 * i for i in range(count)]
     assert [v["url"] for v in vehicles] == [urls.format(p) for p in ports]
-    starts = start_points(load_world("small"), COUNT, seed=0)
+    starts = start_points(load_world(scenario), count, seed=0)
     np.testing.assert_allclose([v["origin"] for v in vehicles], starts, atol=1e-3)
     for v in vehicles:
         heard = result["probe"].get(str(v["sysid"]))
@@ -217,36 +228,29 @@ def test_sitl_fleet_flown_by_gcs_run(autopilot: str, tmp_path: Path) -> None:
     assert result["sitl_exit_code"] == 0, sitl_output
     assert "gcs sitl: stopped" in sitl_output, sitl_output
     assert result["leftover_processes"] == [], result["leftover_processes"]
+    assert result["companion_fleet"] is not None, result["companion_output"][-4000:]
 
-    # gcs run: take-off, velocity control and landing of the launched vehicles.
+    # gcs run: the whole deployment, on the companion's walls and UWB.
     run = tmp_path / "run"
     output = result["run_output"]
     assert "Traceback" not in output, output[-4000:]
-    assert result["run_exit_code"] == 1, output[-4000:]
-    assert "cover objective met" not in output, output[-4000:]
+    assert result["run_exit_code"] == 0, output[-4000:]
+    assert "gcs run: deployed" in output, output[-4000:]
     events = _events(run)
     summary = json.loads((run / "summary.json").read_text())
+    sources = {tuple(e["obstacle_sources"]) for e in events if e["event"] == "preflight"}
+    assert sources == {("companion:196",)}, sources
     created = next(e for e in events if e["event"] == "engine_created")
     launched = set(created["sysids"]) - set(created["first_three"])
-    assert len(launched) == COUNT - 3
     under_control = {e["sysid"] for e in events if e["event"] == "under_velocity_control"}
     assert under_control == launched, output[-4000:]
-    # The law lands a vehicle ('landed'); at the time limit gcs run's shutdown lands the rest.
-    landed = {e["sysid"] for e in events if e["event"] == "landed"}
-    by_shutdown = {v["sysid"] for v in summary["vehicles"] if v.get("land_all") == "landed"}
-    assert launched <= landed | by_shutdown, (landed, by_shutdown)
+    assert summary["los3_fraction"] == 1.0, summary
+    assert summary["localizable"] is True, summary
+    assert summary["collisions"] == 0, summary
+    assert summary["commands_failed"] == 0, [e for e in events if e["event"] == "command_failed"]
     for v in summary["vehicles"]:
         assert v["armed"] is False, v
         assert v["landed_state"] == "on_ground", v
-    failed = [e for e in events if e["event"] == "command_failed"]
-    if autopilot == "ardupilot":
-        # ArduPilot has no OBSTACLE_DISTANCE stream to set an interval for ("No ap_message for
-        # mavlink id (330)"); the bridge falls back to REQUEST_DATA_STREAM. Nothing else fails.
-        assert all(e["name"] == "MAV_CMD_SET_MESSAGE_INTERVAL" for e in failed), failed
-        assert len(failed) <= COUNT, failed
-    else:
-        assert failed == [], failed
-        assert summary["commands_failed"] == 0
 
 
 # ----- the driver, inside the network namespace ----------------------------------------------
@@ -306,18 +310,24 @@ def _leftovers(binary: Path, folder: Path) -> list[int]:
 def _driver(args: argparse.Namespace) -> int:
     out: Path = args.out
     fleet_path = out / "fleet.yaml"
+    companion_fleet = out / "fleet-companion.yaml"
     sitl_dir = out / "sitl"
-    result: dict[str, Any] = {"fleet": None, "probe": {}, "run_exit_code": None, "run_output": ""}
+    result: dict[str, Any] = {
+        "fleet": None, "probe": {}, "companion_fleet": None, "companion_output": "",
+        "run_exit_code": None, "run_output": "",
+    }  # fmt: skip
     env = subprocess_env()
     sitl_log = (out / "sitl.log").open("w")
     sitl = subprocess.Popen(
         module_command(
-            "gcs", "sitl", f"--{args.autopilot}", args.binary, "--count", COUNT,
-            "--scenario", "small", "--write-fleet", fleet_path, "--dir", sitl_dir,
+            "gcs", "sitl", f"--{args.autopilot}", args.binary, "--count", args.count,
+            "--scenario", args.scenario, "--write-fleet", fleet_path, "--dir", sitl_dir,
         ),
         cwd=REPO_ROOT, env=env, stdin=subprocess.DEVNULL, stdout=sitl_log,
         stderr=subprocess.STDOUT, preexec_fn=_die_with_parent,
     )  # fmt: skip
+    companion = None
+    companion_log = (out / "companion.log").open("w")
     try:
         deadline = time.monotonic() + 120
         while not fleet_path.exists() and sitl.poll() is None and time.monotonic() < deadline:
@@ -325,17 +335,39 @@ def _driver(args: argparse.Namespace) -> int:
         if fleet_path.exists():
             result["fleet"] = yaml.safe_load(fleet_path.read_text())
             result["probe"] = _probe(result["fleet"])
+            companion = subprocess.Popen(
+                module_command(
+                    "sim_vehicle.companion", "--fleet", fleet_path, "--uwb", "tcp:0",
+                    "--write-fleet", companion_fleet, "--stats-json", out / "companion.json",
+                ),
+                cwd=REPO_ROOT, env=env, stdin=subprocess.DEVNULL, stdout=companion_log,
+                stderr=subprocess.STDOUT, preexec_fn=_die_with_parent,
+            )  # fmt: skip
+            deadline = time.monotonic() + 60
+            while (
+                not companion_fleet.exists()
+                and companion.poll() is None
+                and time.monotonic() < deadline
+            ):
+                time.sleep(0.2)
+        if companion_fleet.exists():
+            result["companion_fleet"] = yaml.safe_load(companion_fleet.read_text())
             run = subprocess.run(
                 module_command(
-                    "gcs", "run", "--fleet", fleet_path, "--exit-when-deployed",
-                    "--time-limit", TIME_LIMIT_S, "--out", out / "run", "--view", "lines",
+                    "gcs", "run", "--fleet", companion_fleet, "--exit-when-deployed",
+                    "--time-limit", TIME_LIMIT_S[args.scenario], "--out", out / "run",
+                    "--view", "lines",
                 ),
                 cwd=REPO_ROOT, env=env, stdin=subprocess.DEVNULL, capture_output=True,
-                text=True, timeout=DRIVER_TIMEOUT_S - 120,
+                text=True, timeout=DRIVER_TIMEOUT_S[args.scenario] - 180,
             )  # fmt: skip
             result["run_exit_code"] = run.returncode
             result["run_output"] = run.stdout + run.stderr
     finally:
+        if companion is not None:
+            terminate(companion)
+        companion_log.close()
+        result["companion_output"] = (out / "companion.log").read_text()
         if sitl.poll() is None:
             sitl.send_signal(signal.SIGTERM)
         try:
@@ -359,4 +391,6 @@ if __name__ == "__main__":
     parser.add_argument("--autopilot", choices=sorted(ENVIRONMENT), required=True)
     parser.add_argument("--binary", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--count", type=int, required=True)
+    parser.add_argument("--scenario", required=True)
     sys.exit(_driver(parser.parse_args()))

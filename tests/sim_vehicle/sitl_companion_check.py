@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -30,7 +29,7 @@ os.environ["MAVLINK20"] = "1"
 import yaml
 from pymavlink import mavutil
 
-from tests.util import module_command, subprocess_env
+from tests.util import module_command, subprocess_env, terminate
 
 COMPID = 196
 GCS_PORTS = (5760, 5770)
@@ -52,13 +51,7 @@ def _start(cmd: list[str], log: Path) -> subprocess.Popen:
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    terminate(proc, 15)
 
 
 def _ground_stations() -> list[mavutil.mavfile]:

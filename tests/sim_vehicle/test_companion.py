@@ -154,6 +154,43 @@ def test_simstate_is_the_truth_and_global_position_the_fallback(small) -> None:
     assert track.xy == pytest.approx((4.0, 12.0), abs=0.02)
 
 
+def test_px4_sih_truth_is_hil_state_quaternion(small) -> None:
+    """PX4 SIH's display link: HIL_STATE_QUATERNION (lat/lon degE7, attitude w, x, y, z)."""
+    core = CompanionCore(small, [(1, HOME)])
+    track = core.tracks[1]
+    yaw = math.radians(120.0)
+    q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))  # a pure yaw of 120° (clockwise)
+    lat, lon = geodetic(np.array([(3.0, 11.0)]))
+    truth = M.MAVLink_hil_state_quaternion_message(
+        0, q, 0.0, 0.0, 0.0, round(lat[0] * 1e7), round(lon[0] * 1e7), 489_399,
+        0, 0, 0, 0, 0, 0, 0, 0,
+    )  # fmt: skip
+    feed(core, 0.1, heartbeat(), truth, global_position((2.5, 10.5), 0.8), attitude(0.3))
+    assert track.position_source == "HIL_STATE_QUATERNION"
+    assert track.xy == pytest.approx((3.0, 11.0), abs=0.02)
+    assert track.yaw == pytest.approx(yaw)
+    assert track.height_m == pytest.approx(0.8)  # the height is the autopilot's relative_alt
+    assert companion.quaternion_yaw((math.cos(-0.4), 0.0, 0.0, math.sin(-0.4))) == pytest.approx(
+        -0.8
+    )
+
+
+def test_default_ports_follow_the_fleets_autopilot(tmp_path: Path, small) -> None:
+    def fleet(url: str) -> companion.FleetInput:
+        return companion.FleetInput(tmp_path, {}, small, [(1, HOME)], [url], 1.0, None)
+
+    assert companion.default_templates(fleet("tcp:127.0.0.1:5760")) == (
+        "tcp:127.0.0.1:{5762+10*i}",
+        None,
+    )
+    assert companion.default_templates(fleet("udpin:127.0.0.1:14540")) == (
+        "udpin:127.0.0.1:{14030+i}",
+        "udpin:127.0.0.1:{19410+i}",
+    )
+    with pytest.raises(ValueError, match="give --url-template"):
+        companion.default_templates(fleet("serial:/dev/ttyUSB0"))
+
+
 def test_only_the_fleets_autopilots_are_listened_to(small) -> None:
     core = CompanionCore(small, [(1, HOME)])
     core.receive(from_autopilot(simstate((5.0, 5.0), 0.0), sysid=1, compid=196), 0.0)
