@@ -721,6 +721,7 @@ class Supervisor:
                 # GPS-denied: unused, and decoding them for a whole fleet costs the links' time.
                 "GLOBAL_POSITION_INT": 0.0,
                 "GPS_RAW_INT": 0.0,
+                **slot.vehicle.autopilot.preflight_rates,
             }
             try:
                 await slot.vehicle.request_rates(rates)

@@ -402,7 +402,9 @@ class ArduPilotVehicle(Vehicle):
     streams: ClassVar[dict[int, float]] = {
         **COMMON_STREAMS,
         obstacle_stream: 5.0,
-        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
+        # Off until asked, as on ArduCopter SITL's SERIAL0 (SR0_EXTRA3 = 0: no report in 120 s
+        # until a SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM).
+        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 0.0,
     }
     EKF_WARMUP_S: ClassVar[float] = 5.0
     # EKF_STATUS_REPORT flags (EKF_STATUS_FLAGS) before and after the warm-up.

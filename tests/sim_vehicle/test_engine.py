@@ -208,11 +208,15 @@ def test_ardupilot_request_data_stream_and_set_mode_message() -> None:
 def test_ardupilot_reports_no_position_until_the_ekf_is_ready() -> None:
     b = Bench("ardupilot", count=1)
     b.run(3)
+    assert b.take("EKF_STATUS_REPORT") == []  # off until asked, as SR0_EXTRA3 on SITL
+    assert b.command(1, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+                     500_000) == [M.MAV_RESULT_ACCEPTED]  # fmt: skip
+    b.run(1)
     assert b.take("LOCAL_POSITION_NED") == []
     ekf = b.take("EKF_STATUS_REPORT")
     assert ekf and not ekf[-1].flags & M.EKF_POS_HORIZ_REL
     assert b.command(1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == [M.MAV_RESULT_FAILED]
-    b.run(3)
+    b.run(2)
     assert b.take("LOCAL_POSITION_NED")
     assert b.take("EKF_STATUS_REPORT")[-1].flags & M.EKF_POS_HORIZ_REL
 

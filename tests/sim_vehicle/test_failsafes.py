@@ -50,6 +50,9 @@ def px4_airborne(gcs) -> None:
 
 
 def ap_airborne(gcs) -> None:
+    gcs.command(
+        1, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000
+    )  # SR0_EXTRA3 = 0
     gcs.recv("EKF_STATUS_REPORT", 1, lambda m: m.flags & M.EKF_POS_HORIZ_REL, timeout=30)
     assert gcs.set_mode(1, AP_GUIDED) == M.MAV_RESULT_ACCEPTED
     assert gcs.command(1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED

@@ -119,6 +119,9 @@ def test_ardupilot_parameters(start_sim, open_gcs) -> None:
     assert set_param(gcs, 2, "PILOT_TKOFF_ALT", 220, M.MAV_PARAM_TYPE_REAL32).param_value == 220
     assert set_param(gcs, 2, "FS_GCS_ENABLE", 300, M.MAV_PARAM_TYPE_INT8).param_value == 5.0
 
+    gcs.command(
+        2, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000
+    )  # SR0_EXTRA3 = 0
     gcs.recv("EKF_STATUS_REPORT", 2, lambda m: m.flags & M.EKF_POS_HORIZ_REL, timeout=30)
     assert gcs.set_mode(2, AP_GUIDED) == 0
     assert gcs.command(2, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0

@@ -37,7 +37,12 @@ def test_guided_arm_takeoff_velocity_land_disarm(start_sim, open_gcs) -> None:
     assert hb.get_srcComponent() == 1 and hb.custom_mode == 0  # STABILIZE
     gcs.start_heartbeats(SPEEDUP)
 
-    # No position before the EKF has warmed up: arming is refused.
+    # No position before the EKF has warmed up: arming is refused. Its report is off until
+    # asked for, as on SITL's SERIAL0 (SR0_EXTRA3 = 0).
+    assert (
+        gcs.command(1, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000)
+        == M.MAV_RESULT_ACCEPTED
+    )
     ekf = gcs.recv("EKF_STATUS_REPORT", 1)
     if not ekf.flags & M.EKF_POS_HORIZ_REL:
         assert gcs.command(1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED

@@ -74,6 +74,8 @@ class ArduPilot(Autopilot):
     # AP_Proximity never sends OBSTACLE_DISTANCE: its sectors go out as DISTANCE_SENSOR
     # (GCS_MAVLINK::send_proximity), all of them at the DISTANCE_SENSOR rate.
     obstacle_message: ClassVar[str] = "DISTANCE_SENSOR"
+    # Its EKF's readiness; SRx_EXTRA3, which carries it, is 0 on a SITL's SERIAL0.
+    preflight_rates: ClassVar[dict[str, float]] = {"EKF_STATUS_REPORT": 2.0}
     obstacle_setup_hint: ClassVar[str] = (
         "configure a proximity sensor (PRX1_TYPE; in SITL 10 measures to the polygon fence: "
         "`python -m sim_vehicle.companion --upload-fence`), or run a companion lidar sending "

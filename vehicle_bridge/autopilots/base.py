@@ -36,6 +36,8 @@ class Autopilot:
     takeoff_altitude_fraction: ClassVar[float] = 0.9
     #: The message the autopilot itself reports obstacle ranges in (the one to ask a rate of).
     obstacle_message: ClassVar[str] = "OBSTACLE_DISTANCE"
+    #: Further streams a ground station needs from this autopilot before arming, Hz.
+    preflight_rates: ClassVar[dict[str, float]] = {}
     #: What to set up when no obstacle ranges arrive (said by a failed preflight).
     obstacle_setup_hint: ClassVar[str] = (
         "stream OBSTACLE_DISTANCE or DISTANCE_SENSOR from the autopilot, or run a companion "
