@@ -715,6 +715,8 @@ class Supervisor:
             # (and refuses an OBSTACLE_DISTANCE interval); a companion's lidar sends at its own.
             rates = {
                 "LOCAL_POSITION_NED": 10.0,
+                # The heading body-frame scans (a companion's, ArduPilot's sectors) turn by.
+                "ATTITUDE": max(5.0, self.mission.sensor.rate_hz),
                 slot.vehicle.autopilot.obstacle_message: self.mission.sensor.rate_hz,
                 "EXTENDED_SYS_STATE": 2.0,
                 "SYS_STATUS": 1.0,
