@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sim_vehicle.fleet import scenario_xy
+from sim_vehicle.fleet import obstacle_distance_cm, scenario_xy
 from sim_vehicle.links import Faults, Link, make_link
 from sim_vehicle.protocol import (
     Encoder,
@@ -77,7 +77,7 @@ from sim_vehicle.urls import LinkUrl, UrlError, expand_template, parse_url
 from sim_vehicle.uwb_console import BASE_HEIGHT_M, TAG_HEIGHT_M, ConsoleEngine, NodeState, TagWalk
 from sim_vehicle.uwb_console import _endpoint as uwb_endpoint
 from sim_vehicle.uwb_model import UwbErrorModel
-from sim_vehicle.world import ScenarioError, SensorSpec, World, bearing_unit, load_world
+from sim_vehicle.world import ScenarioError, World, bearing_unit, load_world
 from uwb_driver.frame import Role
 
 M = mavlink
@@ -90,7 +90,6 @@ ARDUPILOT_COMPANION_TEMPLATE = "tcp:127.0.0.1:{5762+10*i}"  # SITL instance i's 
 # HIL_STATE_QUATERNION at 25 Hz.
 PX4_COMPANION_TEMPLATE = "udpin:127.0.0.1:{14030+i}"
 PX4_TRUTH_TEMPLATE = "udpin:127.0.0.1:{19410+i}"
-UINT16_MAX = 65535
 HEARTBEAT_PERIOD_S = 1.0
 STREAM_INTERVAL_S = 0.1  # asked of the autopilot for each truth message (10 Hz)
 REQUEST_RETRY_S = 2.0  # ask again this long after an unanswered SET_MESSAGE_INTERVAL
@@ -146,21 +145,6 @@ def quaternion_yaw(q: Sequence[float]) -> float:
     """Yaw (rad, clockwise from north) of a body-to-NED quaternion (w, x, y, z)."""
     w, x, y, z = (float(c) for c in q)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def obstacle_distance_cm(ranges_m: np.ndarray, sensor: SensorSpec) -> np.ndarray:
-    """OBSTACLE_DISTANCE ``distances`` (k, 72) in cm of ranges (k, sectors) in m.
-
-    As ``sim_vehicle.fleet`` fills its own: clipped to [min, max] range, ``max_distance + 1``
-    where nothing is within range, UINT16_MAX in the sectors past ``sensor.sectors``.
-    """
-    ranges_m = np.asarray(ranges_m, dtype=float).reshape(-1, sensor.sectors)
-    min_cm, max_cm = round(sensor.min_range_m * 100), round(sensor.max_range_m * 100)
-    cm = np.clip(np.round(ranges_m * 100), min_cm, max_cm).astype(np.int64)
-    cm[ranges_m >= sensor.max_range_m - 1e-3] = max_cm + 1
-    out = np.full((len(ranges_m), 72), UINT16_MAX, dtype=np.int64)
-    out[:, : sensor.sectors] = cm
-    return out
 
 
 class CompanionCore:

@@ -30,7 +30,7 @@ import numpy as np
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
 from sim_vehicle.protocol import FieldLayout, mavlink
 from sim_vehicle.vehicle import Vehicle
-from sim_vehicle.world import ScenarioError, World, wedge_minima
+from sim_vehicle.world import ScenarioError, SensorSpec, World, wedge_minima
 
 if TYPE_CHECKING:
     from sim_vehicle.companion_lidar import Companions
@@ -60,6 +60,7 @@ PROXIMITY_SECTORS = 8
 PROXIMITY_SENSOR_ID_START = 10
 PROXIMITY_UP_ID = PROXIMITY_SENSOR_ID_START + PROXIMITY_SECTORS + 1
 NO_QUATERNION = [0.0, 0.0, 0.0, 0.0]
+UINT16_MAX = 65535
 
 
 def obstacle_cm(ranges: np.ndarray, min_range_m: float, max_range_m: float) -> np.ndarray:
@@ -69,6 +70,15 @@ def obstacle_cm(ranges: np.ndarray, min_range_m: float, max_range_m: float) -> n
     cm = np.clip(np.round(ranges * 100), min_cm, max_cm).astype(np.int64)
     cm[ranges >= max_range_m - 1e-3] = max_cm + 1
     return cm
+
+
+def obstacle_distance_cm(ranges_m: np.ndarray, sensor: SensorSpec) -> np.ndarray:
+    """OBSTACLE_DISTANCE ``distances`` (k, 72) in cm of ranges (k, sectors) in m: as
+    :func:`obstacle_cm`, and UINT16_MAX (unused) in the sectors past ``sensor.sectors``."""
+    ranges_m = np.asarray(ranges_m, dtype=float).reshape(-1, sensor.sectors)
+    out = np.full((len(ranges_m), 72), UINT16_MAX, dtype=np.int64)
+    out[:, : sensor.sectors] = obstacle_cm(ranges_m, sensor.min_range_m, sensor.max_range_m)
+    return out
 
 
 def geodetic(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -502,9 +512,7 @@ class Fleet:
         sensor = self.spec.sensor
         ranges = self.scan(idx)
         min_cm, max_cm = round(sensor.min_range_m * 100), round(sensor.max_range_m * 100)
-        cm = obstacle_cm(ranges, sensor.min_range_m, sensor.max_range_m)
-        distances = np.full((len(idx), 72), 65535, dtype=np.int64)  # UINT16_MAX: unused sector
-        distances[:, : sensor.sectors] = cm
+        distances = obstacle_distance_cm(ranges, sensor)
         inc = sensor.increment_deg
         t = int(self.time * 1e6)
         rows = distances.tolist()

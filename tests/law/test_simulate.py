@@ -204,22 +204,11 @@ def test_engine_warm_up_loads_every_kernel_a_deployment_uses():
 def test_a_uav_regained_after_the_plan_goes_home() -> None:
     """Lost before the plan and back after it, a UAV is a spare: sent home, not left hovering
     (exploring) until the time limit."""
-    from gcs.deployment import DeploymentEngine, Phase, warm_up
-    from gcs.scenario import mission_of
-    from sim_vehicle.dynamics import Limits, step_velocity_tracking
-    from sim_vehicle.world import load_world
+    from gcs.deployment import Phase
 
-    world = load_world("small")
-    mission = mission_of(world)
-    spec = world.spec
-    start = world.start_positions(spec.uavs, np.random.default_rng(3))
-    warm_up(mission, start)
-    engine = DeploymentEngine(mission, start)
-    n = len(start)
-    pos = np.column_stack([start, np.full(n, spec.vehicle.takeoff_altitude_m)])
-    vel = np.zeros((n, 3))
-    v = spec.vehicle
-    limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+    world, engine, fly = _engine_on_small(seed=3)
+    n = engine.n
+    pos = fly.pos
     victim = next(u for u in range(n) if u not in engine.first_three)
     regained_at = None
     for step in range(1, 900):
@@ -233,11 +222,7 @@ def test_a_uav_regained_after_the_plan_goes_home() -> None:
         if regained_at is None and engine.plan_complete:
             engine.on_regained(victim, t)
             regained_at = t
-        cmd = engine.step(t, pos[:, :2], vel[:, :2], 0.1)
-        v_cmd = np.zeros((n, 3))
-        steer = ~np.isnan(cmd.velocity[:, 0])
-        v_cmd[steer, :2] = cmd.velocity[steer]
-        pos, vel = step_velocity_tracking(pos, vel, v_cmd, 0.1, limits)
+        pos = fly.step(t)
         if regained_at is not None and engine.phase[victim] is not Phase.EXPLORE:
             break
     assert regained_at is not None, "the plan never completed"
@@ -248,29 +233,49 @@ def test_a_uav_regained_after_the_plan_goes_home() -> None:
 def test_no_sensing_never_completes_exploration_or_cover() -> None:
     """UAVs that send no obstacle ranges leave the belief map empty: the engine explores on
     (an empty map is no explored floor) and never claims the cover."""
-    from gcs.deployment import DeploymentEngine, warm_up
-    from gcs.scenario import mission_of
-    from sim_vehicle.dynamics import Limits, step_velocity_tracking
-    from sim_vehicle.world import load_world
-
-    world = load_world("small")
-    mission = mission_of(world)
-    spec = world.spec
-    start = world.start_positions(spec.uavs, np.random.default_rng(4))
-    warm_up(mission, start)
-    engine = DeploymentEngine(mission, start)
-    n = len(start)
-    pos = np.column_stack([start, np.full(n, spec.vehicle.takeoff_altitude_m)])
-    vel = np.zeros((n, 3))
-    v = spec.vehicle
-    limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+    _, engine, fly = _engine_on_small(seed=4)
     for step in range(1, 601):  # 60 s, no observe_scans call: the sensors are off
-        cmd = engine.step(step * 0.1, pos[:, :2], vel[:, :2], 0.1)
-        v_cmd = np.zeros((n, 3))
-        steer = ~np.isnan(cmd.velocity[:, 0])
-        v_cmd[steer, :2] = cmd.velocity[steer]
-        pos, vel = step_velocity_tracking(pos, vel, v_cmd, 0.1, limits)
+        fly.step(step * 0.1)
     kinds = {e.kind for e in engine.events}
     assert not engine.belief.known_free.any()
     assert not engine.exploration_done and not engine.plan_complete
     assert not kinds & {"exploration_complete", "cover_complete"}, kinds
+
+
+class _PointMasses:
+    """The engine's UAVs as sim_vehicle's point masses at take-off height, 0.1 s per step."""
+
+    def __init__(self, engine, start: np.ndarray, vehicle) -> None:
+        from sim_vehicle.dynamics import Limits
+
+        n = len(start)
+        self.engine = engine
+        self.pos = np.column_stack([start, np.full(n, vehicle.takeoff_altitude_m)])
+        self.vel = np.zeros((n, 3))
+        v = vehicle
+        self.limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+
+    def step(self, t: float) -> np.ndarray:
+        """One engine tick at ``t`` and 0.1 s of flight; the new positions (n, 3)."""
+        from sim_vehicle.dynamics import step_velocity_tracking
+
+        cmd = self.engine.step(t, self.pos[:, :2], self.vel[:, :2], 0.1)
+        v_cmd = np.zeros((len(self.pos), 3))
+        steer = ~np.isnan(cmd.velocity[:, 0])
+        v_cmd[steer, :2] = cmd.velocity[steer]
+        self.pos, self.vel = step_velocity_tracking(self.pos, self.vel, v_cmd, 0.1, self.limits)
+        return self.pos
+
+
+def _engine_on_small(seed: int):
+    """``small``'s world, a warmed-up engine on seeded start points, and its point masses."""
+    from gcs.deployment import DeploymentEngine, warm_up
+    from gcs.scenario import mission_of
+    from sim_vehicle.world import load_world
+
+    world = load_world("small")
+    mission = mission_of(world)
+    start = world.start_positions(world.spec.uavs, np.random.default_rng(seed))
+    warm_up(mission, start)
+    engine = DeploymentEngine(mission, start)
+    return world, engine, _PointMasses(engine, start, world.spec.vehicle)

@@ -17,7 +17,7 @@ from sim_vehicle.companion import (
     load_fleet,
     obstacle_distance_cm,
 )
-from sim_vehicle.fleet import geodetic
+from sim_vehicle.fleet import UINT16_MAX, geodetic
 from sim_vehicle.protocol import Decoder, Encoder, mavlink
 from sim_vehicle.uwb_console import ConsoleEngine
 from sim_vehicle.uwb_model import UwbErrorModel
@@ -274,12 +274,12 @@ def test_distance_encoding_with_fewer_sectors(small) -> None:
     cm = obstacle_distance_cm(ranges, world.spec.sensor)[0]
     assert cm[:3].tolist() == [20, 123, 401]  # clipped to min; in range; at max: nothing seen
     assert (cm[3:36] == 401).all()
-    assert (cm[36:] == companion.UINT16_MAX).all()
+    assert (cm[36:] == UINT16_MAX).all()
     core = CompanionCore(world, [(1, HOME)])
     feed(core, 0.0, simstate(HOME, 0.0))
     (_, _, msg), *_ = scans(core, 0.0, 1.0)
     assert msg.increment_f == 10.0
-    assert (np.array(msg.distances[36:]) == companion.UINT16_MAX).all()
+    assert (np.array(msg.distances[36:]) == UINT16_MAX).all()
 
 
 def test_uwb_nodes_anchor_on_the_floor_disarmed_and_tags_walk(small) -> None:
