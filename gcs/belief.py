@@ -220,7 +220,11 @@ class BeliefMap:
         cells = self.cells_of(positions)
         rows = cells[:, 0:1] + self._close_stencil[None, :, 0]
         cols = cells[:, 1:2] + self._close_stencil[None, :, 1]
-        self.scanned_close[rows, cols] = True
+        # A scan near (or, from a drifted or lost vehicle, beyond) the grid's edge: its
+        # stencil must neither raise past the far edge nor wrap around from the near one.
+        height, width = self.scanned_close.shape
+        inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+        self.scanned_close[rows[inside], cols[inside]] = True
 
     def solid(self) -> np.ndarray:
         """Fine raster that sight cannot cross: sensed surfaces, unknown space, the outside.

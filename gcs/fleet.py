@@ -152,6 +152,13 @@ class FleetFile(_Strict):
     )
     max_stagger_s: float = Field(5.0, ge=0, description="Longest launch stagger in all, s")
     min_battery_percent: float = Field(30.0, ge=0, le=100, description="Preflight: if reported")
+    response_lag_s: float = Field(
+        0.0,
+        ge=0,
+        le=5,
+        description="How late vehicles follow velocity setpoints until measured in flight, s "
+        "(the safety filter holds commands that much longer; gcs sitl: PX4 1.0, ArduPilot 0.5)",
+    )
     ekf_origin: EkfOrigin | None = None
 
     @model_validator(mode="after")

@@ -124,7 +124,7 @@ def braking_distance(v: float, a: float, p: float) -> float:
     return v / p if v < a / p else (v * v / a + a / (p * p)) / 2.0
 
 
-def held_braking_curve(r: np.ndarray, a: float, p: float, hold_s: float) -> np.ndarray:
+def held_braking_curve(r: np.ndarray, a: float, p: float, hold_s: float | np.ndarray) -> np.ndarray:
     """The largest speed v that can still stop within ``r`` when it is held ``hold_s`` first.
 
     A command may be flown unchanged for ``hold_s`` (the worst staleness of a setpoint)
@@ -402,7 +402,7 @@ def braking_filter(
     params: BrakingParams,
     v_max: float,
     candidates: np.ndarray | None = None,
-    hold_s: float = 0.0,
+    hold_s: float | np.ndarray = 0.0,
 ) -> np.ndarray:
     """Cap every closing speed at what the braking curve allows (a safety filter).
 
@@ -413,11 +413,15 @@ def braking_filter(
     rule on the commanded velocity instead of the measured one, radial only and at full gain:
     with a ≤ the vehicle's acceleration it keeps UAVs from touching however the other terms
     add up. With ``hold_s`` > 0 the caps are :func:`held_braking_curve`'s: safe for a command
-    flown unchanged that long before the next one can brake it.
+    flown unchanged that long before the next one can brake it. ``hold_s`` may be one value
+    per UAV (N,): a vehicle that follows its commands late holds them longer; a pair takes
+    the longer hold of its two.
     """
     v = desired.copy()
     a, p = params.accel_m_s2, params.gain_per_s
-    reach = params.uav_separation_m + braking_distance(2 * v_max, a, p) + 2 * v_max * hold_s
+    hold = np.broadcast_to(np.asarray(hold_s, dtype=float), (len(positions),))
+    longest = float(hold.max()) if len(hold) else 0.0
+    reach = params.uav_separation_m + braking_distance(2 * v_max, a, p) + 2 * v_max * longest
     pairs = neighbour_pairs(positions, reach, candidates)
     # Contiguous whatever the pair count: one compiled signature of the kernel below, so no
     # compile mid-flight when a single pair comes along.
@@ -425,14 +429,14 @@ def braking_filter(
     n = positions[j] - positions[i]
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
-    cap = held_braking_curve(r - params.uav_separation_m, a, p, hold_s)
+    cap = held_braking_curve(r - params.uav_separation_m, a, p, np.maximum(hold[i], hold[j]))
     both = steered[i] & steered[j]
     share_i = np.where(both, 0.5, np.where(steered[i], 1.0, 0.0))
     share_j = np.where(both, 0.5, np.where(steered[j], 1.0, 0.0))
     toward = obstacle_points - positions[:, None, :]
     d = np.hypot(toward[..., 0], toward[..., 1])
     unit = toward / np.maximum(d, 1e-9)[..., None]
-    wall_cap = held_braking_curve(d - params.obstacle_clearance_m, a, p, hold_s)
+    wall_cap = held_braking_curve(d - params.obstacle_clearance_m, a, p, hold[:, None])
     walls = obstacle_valid & steered[:, None]
     # Crowds and walls couple the constraints: relax them all together until none is broken.
     kernels.relax_closing_speeds(

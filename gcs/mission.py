@@ -72,6 +72,7 @@ from vehicle_bridge import (
 from . import rundir
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
 from .fleet import FleetFile, UwbEntry, VehicleEntry
+from .response import ResponseIdentifier
 from .safety import SetpointSafety
 from .scans import engine_scan, resample_scan
 from .scenario import Mission
@@ -391,6 +392,8 @@ class Supervisor:
         self.net: Network | None = None
         self.engine: EngineProcess | None = None
         self.safety: SetpointSafety | None = None
+        self.response: ResponseIdentifier | None = None
+        self._logged_lag: np.ndarray = np.zeros(0)
         uwb = fleet.uwb or UwbEntry(url="none", protocol="nlink")  # heights and σ: defaults
         self.positioning = TagPositioning(
             [v.uwb_node for v in fleet.vehicles],
@@ -786,8 +789,14 @@ class Supervisor:
         self.engine = await loop.run_in_executor(None, EngineProcess, self.mission, start)
         for uav in self.engine.first_three:
             ready[uav].first_three = True
-        self.safety = SetpointSafety(self.mission, len(ready), self.fleet.setpoint_stale_s)
+        self.safety = SetpointSafety(
+            self.mission, len(ready), self.fleet.setpoint_stale_s, self.fleet.response_lag_s
+        )
         self.safety.warm_up()
+        self.response = ResponseIdentifier(
+            len(ready), 1.0 / self.fleet.setpoint_rate_hz, self.mission.vehicle.a_max_m_s2
+        )
+        self._logged_lag = np.full(len(ready), np.nan)
         self.log_event(
             "gcs", "engine_created", None, uavs=len(ready),
             sysids=[s.sysid for s in ready],
@@ -971,6 +980,7 @@ class Supervisor:
             np.array([s.uav for s in slots])[known], positions[known], velocity[known],
             is_steered[known],
         )  # fmt: skip
+        self._identify_response(steered, known[: len(steered)], safe[: len(steered)])
         climb = self.mission.vehicle.climb_rate_m_s
         descend = self.mission.vehicle.descent_rate_m_s
         for slot, (vx, vy) in zip(steered, safe.tolist(), strict=False):
@@ -982,6 +992,25 @@ class Supervisor:
                 v.set_velocity_ned(vy, vx, -vz)
             except SetpointError as exc:
                 self._fault_nonfinite(slot, (vx, vy, vz), str(exc))
+
+    def _identify_response(self, steered: list[Slot], known: np.ndarray, sent: np.ndarray) -> None:
+        """Feed the commands about to go out and the velocities reported before them to the
+        response identifier; the safety filter holds each command for the vehicle's lag."""
+        uavs = np.array([s.uav for s in steered], dtype=np.intp)[known]
+        measured = np.array([s.velocity[:2] for s in steered]).reshape(-1, 2)[known]
+        self.response.observe(uavs, measured, sent[known])
+        lags = self.response.lags()
+        self.safety.set_lags(lags)
+        changed = np.isfinite(lags) & ~(np.abs(lags - self._logged_lag) < 0.2)
+        for uav in np.flatnonzero(changed):
+            self._logged_lag[uav] = lags[uav]
+            fit = self.response.fit(int(uav))
+            self.log_event(
+                "gcs", "velocity_response", self.uavs[uav].sysid, lag_s=round(fit.lag_s, 2),
+                delay_s=round(fit.delay_s, 2), time_constant_s=round(fit.time_constant_s, 2),
+                rms_m_s=round(fit.rms_m_s, 3),
+                hold_s=round(float(self.safety.hold_s[uav]), 2),
+            )  # fmt: skip
 
     def _observe_scans(self, slots: list[Slot]) -> None:
         """Scans newer than the safety filter's last, at the vehicles' positions now."""
@@ -1360,6 +1389,17 @@ class Supervisor:
             if isinstance(result, Exception):
                 self.log_event("gcs", "disarm_failed", None, error=str(result))
 
+    def _response_doc(self, slot: Slot) -> dict[str, float] | None:
+        fit = None if self.response is None or slot.uav is None else self.response.fit(slot.uav)
+        if fit is None:
+            return None
+        return {
+            "lag_s": round(fit.lag_s, 2),
+            "delay_s": round(fit.delay_s, 2),
+            "time_constant_s": round(fit.time_constant_s, 2),
+            "rms_m_s": round(fit.rms_m_s, 3),
+        }
+
     def _summary(self, exit_code: int, reason: str, land_results: dict[int, str]) -> dict[str, Any]:
         wall = time.monotonic() - self.wall_start
         out = self.output
@@ -1402,6 +1442,7 @@ class Supervisor:
                     "landed_state": tel.landed_state_name if tel else None,
                     "position": [round(float(c), 3) for c in slot.position],
                     "land_all": land_results.get(slot.sysid),
+                    "velocity_response": self._response_doc(slot),
                 }
             )
         late = 1.0 - self.slots_on_time / self.slots_scheduled if self.slots_scheduled else 0.0
@@ -1436,6 +1477,7 @@ class Supervisor:
             "commands_failed": self.counters["commands_failed"],
             "command_attempts": self.counters["command_attempts"],
             "late_ticks_fraction": round(late, 4),
+            "assumed_lag_s": self.fleet.response_lag_s,
             "law_ticks": self.ticks,
             "max_engine_step_s": round(self.max_step_s, 4),
             "engine_step_ms": _percentiles(self.step_times),

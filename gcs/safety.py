@@ -7,7 +7,8 @@ scans of that moment: the braking filter of the law (``gcs.law.braking_filter``)
 closing speed, between UAVs and towards every detected obstacle point, at what can still be
 braked away. A command may be flown unchanged until the next one arrives, so the caps are
 those of a command held ``hold_s`` (``gcs.law.held_braking_curve``): the worst staleness of
-a setpoint the ground station allows.
+a setpoint the ground station allows, plus each vehicle's own lag in following it
+(``gcs.response``: measured in flight, assumed ``lag_s`` until then).
 
 No I/O and no clock here: arrays in, arrays out.
 """
@@ -25,11 +26,13 @@ OBSTACLE_GROUPS = 8  # nearest obstacle point per 45° arc of each scan, as the 
 class SetpointSafety:
     """Obstacle points of the latest scan of each UAV, and the filter over them."""
 
-    def __init__(self, mission: Mission, uavs: int, hold_s: float) -> None:
+    def __init__(self, mission: Mission, uavs: int, hold_s: float, lag_s: float = 0.0) -> None:
         self.braking = mission.law.braking
         self.v_max = mission.vehicle.v_max_m_s
         self.max_range_m = mission.sensor.max_range_m
-        self.hold_s = hold_s
+        self.stale_s = hold_s
+        self.assumed_lag_s = lag_s
+        self.hold_s = np.full(uavs, hold_s + lag_s)  # per UAV
         self.points = np.zeros((uavs, OBSTACLE_GROUPS, 2))
         self.valid = np.zeros((uavs, OBSTACLE_GROUPS), dtype=bool)
 
@@ -42,6 +45,10 @@ class SetpointSafety:
         )
         self.points[uavs] = points
         self.valid[uavs] = valid
+
+    def set_lags(self, lags: np.ndarray) -> None:
+        """Each UAV's measured lag (s), NaN where not yet measured (the assumed one holds)."""
+        self.hold_s = self.stale_s + np.where(np.isfinite(lags), lags, self.assumed_lag_s)
 
     def filter(
         self, uavs: np.ndarray, positions: np.ndarray, desired: np.ndarray, steered: np.ndarray
@@ -61,7 +68,7 @@ class SetpointSafety:
             self.valid[uavs],
             self.braking,
             self.v_max,
-            hold_s=self.hold_s,
+            hold_s=self.hold_s[uavs],
         )
 
     def warm_up(self) -> None:

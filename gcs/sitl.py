@@ -121,6 +121,7 @@ class Sitl(ABC):
 
     flavor: ClassVar[str]
     option: ClassVar[str]  # the command-line option naming the binary
+    response_lag_s: ClassVar[float]  # velocity tracking lag to assume until measured, s
     max_count: ClassVar[int]
 
     def __init__(
@@ -215,6 +216,8 @@ class Sitl(ABC):
                 for inst in self.instances
             ],
             "takeoff_altitude_m": self.world.spec.vehicle.takeoff_altitude_m,
+            # Until the GCS has measured each vehicle in flight (gcs.response).
+            "response_lag_s": self.response_lag_s,
         }
         if self.speedup != 1.0:
             doc["speedup"] = self.speedup
@@ -245,6 +248,7 @@ class ArduPilotSitl(Sitl):
 
     flavor = "ardupilot"
     option = "--ardupilot"
+    response_lag_s = 0.5  # GUIDED velocity: 0.1–0.2 s delay + 0.3–0.4 s lag (SITL tlogs)
     max_count = 250
 
     def __init__(
@@ -309,6 +313,7 @@ class Px4Sitl(Sitl):
 
     flavor = "px4"
     option = "--px4"
+    response_lag_s = 1.0  # SIH offboard velocity: first-order lag of 0.7–1.3 s (SITL tlogs)
     max_count = 254  # system ids 1..254
     autostart = 10040  # airframe 10040_sihsim_quadx
     model = "sihsim_quadx"

@@ -88,6 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the autopilot reports no obstacle ranges (ArduPilot without PRX1_TYPE, PX4 "
         "without collision prevention); --companion-lidar may still supply them",
     )
+    p.add_argument(
+        "--velocity-lag",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="horizontal velocity tracking's first-order time constant, s (default 0: instant; "
+        "PX4 SIH fits 0.7-1.0, ArduCopter SITL about 0.55 with its delay)",
+    )
     p.add_argument("--uwb-rate", type=float, default=20.0, help="tag report rate, Hz (default 20)")
     p.add_argument(
         "--uwb-base-rate", type=float, default=5.0, help="vehicle node report rate, Hz (default 5)"
@@ -180,6 +188,8 @@ class SimVehicleApp:
     def __init__(self, args: argparse.Namespace) -> None:
         if not 1 <= args.count <= 254:
             raise ValueError(f"--count {args.count}: must be 1..254 (255 is the GCS)")
+        if not 0.0 <= args.velocity_lag <= 10.0:  # also refuses NaN
+            raise ValueError(f"--velocity-lag {args.velocity_lag}: must be 0..10 s")
         self.args = args
         self.world = load_world(args.scenario)
         self.key = load_signing_key(args.signing_key) if args.signing_key else None
@@ -193,6 +203,7 @@ class SimVehicleApp:
             drift_sigma=args.drift,
             companion_compid=args.companion_lidar,
             obstacle_sensor=not args.no_obstacle_sensor,
+            velocity_lag_s=args.velocity_lag,
         )
         self.urls = vehicle_urls(args)
         faults = Faults(args.loss, args.latency / 1000.0, args.speedup, args.seed)

@@ -1,8 +1,10 @@
 """Point-mass multirotor kinematics shared by sim_vehicle and ``gcs simulate``.
 
-Each vehicle tracks a commanded velocity with bounded acceleration:
+Each vehicle tracks a commanded velocity with bounded acceleration, horizontally through a
+first-order lag of time constant τ (``Limits.velocity_lag_s``; 0 tracks at once):
 
-    Δv = clip(v_cmd − v, a_max·dt)          (norm-limited, 3-D)
+    e  = (v_cmd,xy − v_xy)·min(1, dt/τ),  v_cmd,z − v_z
+    Δv = clip(e, a_max·dt)                  (norm-limited, 3-D)
     v  ← v + Δv,  |v_xy| ≤ v_max,  −v_down ≤ v_z ≤ v_up
     p  ← p + v·dt
 
@@ -33,6 +35,11 @@ class Limits:
     a_max: float  # m/s²
     v_up: float  # climb, m/s
     v_down: float  # descent, m/s
+    # Horizontal velocity tracking's time constant, s. Real autopilots are not instant: from
+    # SITL tlogs of FireField's own runs, PX4 SIH's offboard velocity loop fits a first-order
+    # lag of 0.7–1.0 s (MPC_XY_VEL_P_ACC 1.8 ⇒ 1/1.8 ≈ 0.56 s, plus its integrator), ArduCopter
+    # SITL's GUIDED a 0.2–0.3 s delay plus a 0.3 s lag (docs/vehicle_response.md).
+    velocity_lag_s: float = 0.0
 
 
 def step_velocity_tracking(
@@ -52,6 +59,7 @@ def step_velocity_tracking(
         float(limits.a_max * dt),
         float(limits.v_up),
         float(limits.v_down),
+        1.0 if limits.velocity_lag_s <= dt else float(dt / limits.velocity_lag_s),
         new_pos,
         new_vel,
     )
@@ -69,7 +77,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True)
-def _track(pos, vel, v_cmd, dt, v_max, a_step, v_up, v_down, new_pos, new_vel):
+def _track(pos, vel, v_cmd, dt, v_max, a_step, v_up, v_down, lag_gain, new_pos, new_vel):
     """The whole step per vehicle, operation for operation as the array form in the docstring.
 
     Norms are √(x² + y² [+ z²]) summed in index order and the scaling is ``lim / max(n, 1e-12)``
@@ -82,7 +90,7 @@ def _track(pos, vel, v_cmd, dt, v_max, a_step, v_up, v_down, new_pos, new_vel):
             s = v_max / max(n, 1e-12)
             tx, ty = tx * s, ty * s
         tz = _clip(v_cmd[i, 2], -v_down, v_up)
-        dx, dy, dz = tx - vel[i, 0], ty - vel[i, 1], tz - vel[i, 2]
+        dx, dy, dz = (tx - vel[i, 0]) * lag_gain, (ty - vel[i, 1]) * lag_gain, tz - vel[i, 2]
         n = math.sqrt(dx * dx + dy * dy + dz * dz)
         if n > a_step:
             s = a_step / max(n, 1e-12)

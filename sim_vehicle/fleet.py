@@ -115,6 +115,7 @@ class Fleet:
         drift_sigma: float = 0.0,
         companion_compid: int | None = None,
         obstacle_sensor: bool = True,
+        velocity_lag_s: float = 0.0,
     ) -> None:
         if not 1 <= count <= 254:
             raise ValueError(f"count {count}: one MAVLink network holds 1..254 vehicles")
@@ -128,7 +129,9 @@ class Fleet:
         self.ticks = 0
         self._control_every = max(1, round(physics_hz / CONTROL_HZ))
         v = self.spec.vehicle
-        self.limits = Limits(v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s)
+        self.limits = Limits(
+            v.v_max_m_s, v.a_max_m_s2, v.climb_rate_m_s, v.descent_rate_m_s, velocity_lag_s
+        )
         n = count
         self.pos = np.zeros((n, 3))
         self.pos[:, :2] = self.origin

@@ -176,3 +176,34 @@ def test_deploys_without_uwb_and_says_positioning_is_off(tmp_path: Path) -> None
     assert summary["uwb"] is None and summary["positioning"]["frames"] == 0
     assert any(e["event"] == "uwb_off" for e in gcs.events())
     assert_all_landed(stats, sim.output())
+
+
+def test_a_lagging_fleet_is_measured_in_flight_and_kept_off_the_walls(tmp_path: Path) -> None:
+    """Vehicles that follow velocity setpoints through a 1 s first-order lag (PX4 SIH's
+    offboard loop is 0.7–1.3 s): the GCS measures each one's lag in flight and holds its
+    commands that much longer in the safety filter. Without that, the same run (seed 3)
+    hit the walls 6 times."""
+    sim = Sim(tmp_path / "sim", "--seed", 3, "--velocity-lag", 1.0)
+    # Slower near walls: cover takes ~115 s, about the scenario's whole time limit.
+    gcs = Gcs(sim.fleet_path, tmp_path / "run", "--exit-when-deployed", "--time-limit", "300")
+    try:
+        code = gcs.wait(400)
+        stats = sim.stop()
+    finally:
+        gcs.kill()
+        sim.kill()
+    out = gcs.output()
+    assert code == 0, out
+    summary = gcs.summary()
+    assert summary["los3_fraction"] == 1.0 and summary["localizable"]
+    assert summary["collisions"] == 0 and summary["wall_collisions_reported"] == 0
+    assert summary["min_obstacle_clearance_m"] > 0.0
+    assert summary["commands_failed"] == 0
+    fits = [v["velocity_response"] for v in summary["vehicles"] if v["velocity_response"]]
+    assert len(fits) >= 3
+    for fit in fits:  # the lag itself, plus up to a few ticks of report age
+        assert 0.9 <= fit["lag_s"] <= 1.6, fit
+        assert fit["time_constant_s"] == pytest.approx(1.0, abs=0.3), fit
+    logged = [e for e in gcs.events() if e["event"] == "velocity_response"]
+    assert logged and all(e["hold_s"] >= e["lag_s"] for e in logged)
+    assert_all_landed(stats, sim.output())

@@ -479,6 +479,25 @@ def test_frontier_is_where_an_unknown_boundary_can_be_scanned_up_close():
     assert not belief.frontier(traversable).any()
 
 
+def test_scans_at_or_beyond_the_grid_edge_mark_only_what_lies_inside():
+    """A vehicle that drifted or was pushed off the floor still reports scans: their
+    'scanned close' stencil is cut at the edges, never raised past or wrapped around.
+    (PX4 SITL once raised IndexError here mid-run.)"""
+    _, mission = load_scenario("small")
+    belief = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    far_corner = belief.cell_centres(np.array(belief.scanned_close.shape) - 1)
+    belief.note_scan_positions(np.array([far_corner, far_corner + 5.0]))
+    marked = np.argwhere(belief.scanned_close)
+    assert len(marked) > 0
+    height, width = belief.scanned_close.shape
+    # All near the far corner: nothing wrapped to the near edges.
+    assert marked[:, 0].min() > height // 2 and marked[:, 1].min() > width // 2
+    near = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    near.note_scan_positions(np.array([[-3.0, -3.0]]))
+    marked = np.argwhere(near.scanned_close)
+    assert marked[:, 0].max() < height // 2 and marked[:, 1].max() < width // 2
+
+
 def test_farthest_point_in_sight_is_the_last_clear_one(explored_small):
     world, belief = explored_small
     rng = np.random.default_rng(11)

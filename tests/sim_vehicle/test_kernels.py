@@ -31,7 +31,9 @@ def _reference_step(pos, vel, v_cmd, dt, limits):
     target = v_cmd.copy()
     target[:, :2] = limit_norm(target[:, :2], limits.v_max)
     target[:, 2] = np.clip(target[:, 2], -limits.v_down, limits.v_up)
-    new_vel = vel + limit_norm(target - vel, limits.a_max * dt)
+    error = target - vel
+    error[:, :2] *= min(1.0, dt / limits.velocity_lag_s) if limits.velocity_lag_s > 0 else 1.0
+    new_vel = vel + limit_norm(error, limits.a_max * dt)
     new_vel[:, :2] = limit_norm(new_vel[:, :2], limits.v_max)
     new_vel[:, 2] = np.clip(new_vel[:, 2], -limits.v_down, limits.v_up)
     new_pos = pos + new_vel * dt
@@ -51,15 +53,27 @@ _values = st.one_of(
 @given(
     state=hnp.arrays(np.float64, st.tuples(st.integers(1, 12), st.just(9)), elements=_values),
     dt=st.sampled_from([0.1, 0.02, 0.05, 1.0]),
+    lag=st.sampled_from([0.0, 0.02, 0.8]),
 )
-def test_velocity_tracking_is_bit_for_bit_the_numpy_step(state, dt):
+def test_velocity_tracking_is_bit_for_bit_the_numpy_step(state, dt, lag):
     pos, vel, cmd = state[:, :3].copy(), state[:, 3:6].copy(), state[:, 6:].copy()
     pos[::2, 2] = np.abs(pos[::2, 2]) * 0.01  # some vehicles at or near the floor
-    limits = Limits(2.5, 3.0, 1.0, 0.7)
+    limits = Limits(2.5, 3.0, 1.0, 0.7, velocity_lag_s=lag)
     want_p, want_v = _reference_step(pos, vel, cmd, dt, limits)
     got_p, got_v = step_velocity_tracking(pos, vel, cmd, dt, limits)
     assert got_p.tobytes() == want_p.tobytes()
     assert got_v.tobytes() == want_v.tobytes()
+
+
+def test_a_lagging_vehicle_reaches_63_percent_of_a_step_after_one_time_constant():
+    limits = Limits(2.5, 30.0, 1.0, 0.7, velocity_lag_s=0.8)
+    pos, vel = np.zeros((1, 3)), np.zeros((1, 3))
+    cmd = np.array([[1.0, 0.0, 0.0]])
+    for _ in range(40):  # 0.8 s at 50 Hz
+        pos, vel = step_velocity_tracking(pos, vel, cmd, 0.02, limits)
+    assert vel[0, 0] == pytest.approx(1.0 - (1.0 - 0.02 / 0.8) ** 40)
+    assert 0.6 < vel[0, 0] < 0.65
+    assert vel[0, 1] == 0.0
 
 
 def test_velocity_tracking_takes_strided_views_and_leaves_inputs_alone():
