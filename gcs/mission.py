@@ -84,6 +84,7 @@ ALTITUDE_GAIN = 1.5  # 1/s: altitude hold while flying, as gcs simulate
 MAX_LEAD_S = 0.3  # a position report is carried forward by its velocity at most this long
 CONTROL_MODES = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 LAND_MODES = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
+RESPONSE_EVERY = 5  # setpoint ticks between refreshes of the vehicles' measured lags
 MODE_GRACE_S = 1.0  # vehicle time out of velocity control before the GCS reacts
 LAND_ATTEMPTS = 3  # NAV_LAND transactions (each already retried by the bridge)
 # The engine process yields the CPU to the links (and, here, to sims), but not so far that a
@@ -394,6 +395,7 @@ class Supervisor:
         self.safety: SetpointSafety | None = None
         self.response: ResponseIdentifier | None = None
         self._logged_lag: np.ndarray = np.zeros(0)
+        self._response_ticks = 0
         uwb = fleet.uwb or UwbEntry(url="none", protocol="nlink")  # heights and σ: defaults
         self.positioning = TagPositioning(
             [v.uwb_node for v in fleet.vehicles],
@@ -999,6 +1001,9 @@ class Supervisor:
         uavs = np.array([s.uav for s in steered], dtype=np.intp)[known]
         measured = np.array([s.velocity[:2] for s in steered]).reshape(-1, 2)[known]
         self.response.observe(uavs, measured, sent[known])
+        self._response_ticks += 1
+        if self._response_ticks % RESPONSE_EVERY:
+            return
         lags = self.response.lags()
         self.safety.set_lags(lags)
         changed = np.isfinite(lags) & ~(np.abs(lags - self._logged_lag) < 0.2)

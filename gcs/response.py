@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 DELAY_TICKS = np.arange(0, 11)  # 0–1.0 s at 10 Hz
 TIME_CONSTANTS_S = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0])
@@ -88,38 +89,21 @@ class ResponseIdentifier:
         ``uavs`` are the steered UAVs of this tick; the others keep their state. Non-finite
         rows are skipped.
         """
-        uavs = np.asarray(uavs, dtype=np.intp)
-        ok = np.isfinite(measured).all(axis=1) & np.isfinite(commanded).all(axis=1)
-        uavs, measured, commanded = uavs[ok], measured[ok], commanded[ok]
-        if len(uavs) == 0:
-            return
-        fresh = ~self.seen[uavs]
-        if fresh.any():  # every model starts where the vehicle is, commands as if held
-            new = uavs[fresh]
-            self.model[new] = measured[fresh][:, None, None, :]
-            self.history[new] = measured[fresh][:, None, :]
-            self.seen[new] = True
-        old = uavs[~fresh]
-        if len(old):
-            self._update(old, measured[~fresh])
-        self.history[uavs, 1:] = self.history[uavs, :-1]
-        self.history[uavs, 0] = commanded
-        f = self.forget
-        self.weight[uavs] = f * self.weight[uavs] + 1.0
-        self.sum_c[uavs] = f * self.sum_c[uavs] + commanded
-        self.sum_c2[uavs] = f * self.sum_c2[uavs] + np.einsum("ij,ij->i", commanded, commanded)
-
-    def _update(self, uavs: np.ndarray, measured: np.ndarray) -> None:
-        # The command sent d ticks before the last one drives every model of delay d.
-        driving = self.history[uavs][:, DELAY_TICKS, None, :]  # (M, D, 1, 2)
-        x = self.model[uavs]
-        step = self.alpha[None, None, :, None] * (driving - x)
-        norm = np.sqrt(np.einsum("...k,...k->...", step, step))[..., None]
-        step *= np.minimum(1.0, self.accel_step / np.maximum(norm, 1e-12))
-        x += step
-        self.model[uavs] = x
-        miss = x - measured[:, None, None, :]
-        self.cost[uavs] = self.forget * self.cost[uavs] + np.einsum("...k,...k->...", miss, miss)
+        _observe(
+            np.asarray(uavs, dtype=np.intp),
+            np.ascontiguousarray(measured, dtype=float).reshape(-1, 2),
+            np.ascontiguousarray(commanded, dtype=float).reshape(-1, 2),
+            self.history,
+            self.model,
+            self.cost,
+            self.weight,
+            self.sum_c,
+            self.sum_c2,
+            self.seen,
+            self.alpha,
+            self.accel_step,
+            self.forget,
+        )
 
     def lags(self) -> np.ndarray:
         """Identified lag d + τ per UAV, s; NaN where its response is not yet identified."""
@@ -152,3 +136,49 @@ class ResponseIdentifier:
             rms_m_s=float(np.sqrt(cost[k] / w / 2.0)),
             samples=w,
         )
+
+
+@njit(cache=True)
+def _observe(
+    uavs, measured, commanded, history, model, cost, weight, sum_c, sum_c2, seen, alpha,
+    accel_step, forget,
+):  # fmt: skip
+    """One tick for UAVs ``uavs``: every grid model steps (the command sent d ticks before the
+    last one drives each model of delay d: the docstring's recursion) and its miss against the
+    velocity measured now is scored; then the command sent now enters the history."""
+    depth, delays, taus = history.shape[1], model.shape[1], model.shape[2]
+    for m in range(uavs.shape[0]):
+        u = uavs[m]
+        vx, vy = measured[m, 0], measured[m, 1]
+        cx_now, cy_now = commanded[m, 0], commanded[m, 1]
+        if not (
+            np.isfinite(vx) and np.isfinite(vy) and np.isfinite(cx_now) and np.isfinite(cy_now)
+        ):
+            continue
+        if not seen[u]:  # every model starts where the vehicle is, commands as if held
+            for d in range(delays):
+                for k in range(taus):
+                    model[u, d, k, 0], model[u, d, k, 1] = vx, vy
+            for j in range(depth):
+                history[u, j, 0], history[u, j, 1] = vx, vy
+            seen[u] = True
+        else:
+            for d in range(delays):
+                cx, cy = history[u, d, 0], history[u, d, 1]
+                for k in range(taus):
+                    x, y = model[u, d, k, 0], model[u, d, k, 1]
+                    sx, sy = alpha[k] * (cx - x), alpha[k] * (cy - y)
+                    n = (sx * sx + sy * sy) ** 0.5
+                    if n > accel_step:
+                        sx, sy = sx * accel_step / n, sy * accel_step / n
+                    x, y = x + sx, y + sy
+                    model[u, d, k, 0], model[u, d, k, 1] = x, y
+                    ex, ey = x - vx, y - vy
+                    cost[u, d, k] = forget * cost[u, d, k] + ex * ex + ey * ey
+        for j in range(depth - 1, 0, -1):
+            history[u, j, 0], history[u, j, 1] = history[u, j - 1, 0], history[u, j - 1, 1]
+        history[u, 0, 0], history[u, 0, 1] = cx_now, cy_now
+        weight[u] = forget * weight[u] + 1.0
+        sum_c[u, 0] = forget * sum_c[u, 0] + cx_now
+        sum_c[u, 1] = forget * sum_c[u, 1] + cy_now
+        sum_c2[u] = forget * sum_c2[u] + cx_now * cx_now + cy_now * cy_now
