@@ -4,8 +4,9 @@
 
 1. open every link (``vehicle_bridge.Network``) and the UWB port;
 2. wait for every vehicle's heartbeat (the missing ones are listed; ``allow_partial`` goes on);
-3. preflight: heartbeat, flavor, disarmed, on the ground, position (and EKF) valid, sensors
-   healthy and battery if SYS_STATUS reports them, start point inside the floor outline;
+3. preflight (``gcs.preflight``): heartbeat, flavor, disarmed, on the ground, position (and
+   EKF) valid, an obstacle source, sensors healthy and battery if SYS_STATUS reports them,
+   start point inside the floor outline;
 4. arm and take off in parallel with a bounded stagger, all but the engine's first three
    (which become stations where they stand), then hand each over to velocity control
    (PX4 OFFBOARD, ArduPilot GUIDED);
@@ -23,7 +24,7 @@ x = x0 + east, y = y0 + north. Setpoints go back as north = v_y, east = v_x and
 down = −k_z·(h − z), the altitude hold of ``gcs simulate``.
 
 The engine is pure but may take from milliseconds to seconds a tick (map refreshes, station
-planning), so it runs in its own process (:class:`EngineProcess`): the asyncio loop (links,
+planning), so it runs in its own process (``gcs.engine_process``): the asyncio loop (links,
 setpoints, landings, UWB) never waits for it. A tick is *late* when its answer is not back by
 the next tick; while the engine is busy the vehicles keep their last command, and after
 ``setpoint_stale_s`` they hover.
@@ -42,19 +43,14 @@ import asyncio
 import contextlib
 import logging
 import math
-import multiprocessing
-import os
 import signal
-import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
 import numpy as np
-import shapely
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim_vehicle.world import World
@@ -69,8 +65,9 @@ from vehicle_bridge import (
     Vehicle,
 )
 
-from . import rundir
-from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
+from . import preflight, rundir
+from .deployment import AIRBORNE, FLYING, Phase
+from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
 from .fleet import FleetFile, UwbEntry, VehicleEntry
 from .response import ResponseIdentifier
 from .safety import SetpointSafety
@@ -87,16 +84,9 @@ LAND_MODES = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
 RESPONSE_EVERY = 5  # setpoint ticks between refreshes of the vehicles' measured lags
 MODE_GRACE_S = 1.0  # vehicle time out of velocity control before the GCS reacts
 LAND_ATTEMPTS = 3  # NAV_LAND transactions (each already retried by the bridge)
-# The engine process yields the CPU to the links (and, here, to sims), but not so far that a
-# busy neighbour at the default priority starves it (nice 10 left it a tenth of a core).
-ENGINE_NICENESS = 5
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
 PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
-# The engine compiles its kernels on a machine's first run: about a minute here, several on a
-# machine a few times slower and busy. The vehicles wait on the floor meanwhile.
-ENGINE_START_S = 900.0
-NOT_NEEDED_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER  # preflight ignores their health
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
 STEERED = set(FLYING)
@@ -170,164 +160,6 @@ class Slot:
         self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, -d])
         self.velocity = np.array([ve, vn, -vd])
         return True
-
-
-@dataclass
-class TickInput:
-    t: float
-    dt: float
-    positions: np.ndarray  # (N, 2)
-    velocities: np.ndarray  # (N, 2)
-    scan_uavs: np.ndarray
-    scan_positions: np.ndarray
-    scan_ranges: np.ndarray
-    landed: list[tuple[int, np.ndarray, float]]
-    lost: list[int]
-    regained: list[int]
-    #: (M,) whether each scan's hits are localized (``gcs.scans``); None: all are.
-    scan_localized: np.ndarray | None = None
-
-
-@dataclass
-class TickOutput:
-    velocity: np.ndarray
-    land: list[int]
-    events: list[Any]
-    phase: np.ndarray  # Phase objects
-    cover_time: float | None
-    settled: bool
-    stations: list[tuple[int, tuple[float, float]]]  # (uav, position) in landing order
-    belief_cover: float
-    step_s: float
-    exploration_starved: bool = False
-
-
-class EngineWorker:
-    """Owns the engine; every call on it happens here, in order (in the engine process)."""
-
-    def __init__(self, engine: DeploymentEngine) -> None:
-        self.engine = engine
-        self._events_seen = 0
-
-    def tick(self, inp: TickInput) -> TickOutput:
-        start = time.perf_counter()
-        e = self.engine
-        for uav, position, t in inp.landed:
-            e.on_landed(uav, position, t)
-        for uav in inp.lost:
-            e.on_lost(uav, inp.t)
-        for uav in inp.regained:
-            e.on_regained(uav, inp.t)
-        if len(inp.scan_uavs):
-            e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
-        cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)
-        events = e.events[self._events_seen :]
-        self._events_seen = len(e.events)
-        stations = [(s.uav, (float(s.position[0]), float(s.position[1]))) for s in e.stations]
-        return TickOutput(
-            cmds.velocity,
-            list(cmds.land),
-            events,
-            e.phase.copy(),
-            e.cover_time,
-            e.settled,
-            stations,
-            e.belief_cover_fraction(),
-            time.perf_counter() - start,
-            e.exploration_starved,
-        )
-
-
-_WORKER: EngineWorker | None = None
-
-
-def _engine_process_init(mission: Mission, start: np.ndarray, parent: int) -> None:
-    """In the engine process: build the engine, and die with the ground station."""
-    global _WORKER
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the ground station's to handle
-    with contextlib.suppress(OSError):  # links and setpoints first: a late law tick only hovers
-        os.nice(ENGINE_NICENESS)
-    with contextlib.suppress(Exception):  # Linux: SIGKILL when the parent dies
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-    def watch_parent() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(0)
-
-    threading.Thread(target=watch_parent, daemon=True, name="parent watch").start()
-    warm_up(mission, start)
-    _WORKER = EngineWorker(DeploymentEngine(mission, start))
-
-
-def _engine_first_three() -> list[int]:
-    return _WORKER.engine.first_three
-
-
-def _engine_tick(inp: TickInput) -> TickOutput:
-    return _WORKER.tick(inp)
-
-
-class EngineProcess:
-    """The deployment engine in its own process, one tick at a time.
-
-    The engine's long numpy and scipy calls (map refreshes, station planning) can take
-    seconds for a large fleet and many of them hold the GIL: on a thread they would stall the
-    event loop, and with it the setpoint stream (PX4 drops out of OFFBOARD after 1 s without
-    one). In a process they cannot; a tick's inputs and answer are small (positions, fresh
-    scans, commands, new events).
-    """
-
-    def __init__(self, mission: Mission, start: np.ndarray) -> None:
-        self._pool = ProcessPoolExecutor(
-            max_workers=1,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_engine_process_init,
-            initargs=(mission, np.asarray(start, dtype=float), os.getpid()),
-        )
-        started = self._pool.submit(_engine_first_three)
-        try:
-            self.first_three = started.result(timeout=ENGINE_START_S)
-        except Exception as exc:  # a dead engine process, or one that never got going
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            what = "did not start" if isinstance(exc, TimeoutError) else "failed to start"
-            raise MissionError(
-                f"the deployment engine {what} within {ENGINE_START_S:g} s: {exc!r}"
-            ) from None
-
-    async def tick(self, inp: TickInput) -> TickOutput:
-        return await asyncio.wrap_future(self._pool.submit(_engine_tick, inp))
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _id_ranges(ids: list[int]) -> str:
-    """``[1, 2, 3, 5]`` → ``"1–3, 5"``."""
-    parts: list[str] = []
-    for k, i in enumerate(ids):
-        if k and i == ids[k - 1] + 1:
-            continue
-        j = k
-        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
-            j += 1
-        parts.append(str(i) if j == k else f"{i}–{ids[j]}")
-    return ", ".join(parts)
-
-
-def _preflight_progress(failing: dict[int, list[str]], waited: float, left: float) -> str:
-    """One line: which vehicles still wait, grouped by what they wait for."""
-    waiting: dict[str, list[int]] = {}
-    for sysid, problems in sorted(failing.items()):
-        for problem in problems:
-            waiting.setdefault(problem, []).append(sysid)
-    parts = [f"{problem} (sysid {_id_ranges(ids)})" for problem, ids in waiting.items()]
-    return (
-        f"gcs run: preflight {waited:.0f} s, {len(failing)} vehicle(s) waiting "
-        f"({left:.0f} s left): " + "; ".join(parts)
-    )
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:
@@ -669,73 +501,31 @@ class Supervisor:
 
     # ----- preflight -------------------------------------------------------------------------
     def _preflight_problems(self, slot: Slot) -> list[str]:
-        v = slot.vehicle
-        t = v.telemetry
-        problems = []
-        now = time.monotonic()
-        if t.last_heartbeat is None or now - t.last_heartbeat > self.clock.wall(
-            self.fleet.timeouts.heartbeat_lost_s
-        ):
-            problems.append("no recent heartbeat")
-        if v.flavor not in CONTROL_MODES:
-            problems.append(f"autopilot flavor {v.flavor!r} is not flown by the GCS")
-        if t.armed:
-            problems.append("already armed")
-        if t.landed_state_name not in ("on_ground", "undefined"):
-            problems.append(f"not on the ground ({t.landed_state_name})")
-        if t.position_ned is None:
-            problems.append("no LOCAL_POSITION_NED yet")
-        elif t.position_time is not None and now - t.position_time > self.clock.wall(2.0):
-            problems.append("LOCAL_POSITION_NED is stale")
-        if t.estimator_flags is not None and not t.position_valid:
-            problems.append("estimator reports no valid horizontal position")
-        elif t.estimator_flags is None and v.flavor == "ardupilot":
-            problems.append("no EKF_STATUS_REPORT yet")
-        if not t.obstacle_sources:  # no eyes: it would fly blind and the map would stay empty
-            problems.append(f"no obstacle ranges heard: {v.autopilot.obstacle_setup_hint}")
-        status = self.sys_status.get(slot.sysid)
-        if status is not None:
-            enabled = status.onboard_control_sensors_enabled
-            # A swarm flies without RC: PX4 reports its receiver enabled and unhealthy then.
-            unhealthy = enabled & ~status.onboard_control_sensors_health & ~NOT_NEEDED_SENSORS
-            if unhealthy:
-                problems.append(f"sensors unhealthy (SYS_STATUS bits {unhealthy:#x})")
-            if 0 <= status.battery_remaining < self.fleet.min_battery_percent:
-                problems.append(
-                    f"battery {status.battery_remaining} % below "
-                    f"{self.fleet.min_battery_percent:g} %"
-                )
-        if slot.update_position(self.clock.speedup):
-            x, y = slot.position[:2]
-            if not shapely.contains_xy(shapely.Polygon(self.mission.area), x, y):
-                problems.append(f"start point ({x:.2f}, {y:.2f}) is outside the floor outline")
-        return problems
+        start = slot.position[:2] if slot.update_position(self.clock.speedup) else None
+        return preflight.vehicle_problems(
+            slot.vehicle,
+            self.sys_status.get(slot.sysid),
+            start,
+            self.mission.area,
+            heartbeat_lost_s=self.clock.wall(self.fleet.timeouts.heartbeat_lost_s),
+            position_stale_s=self.clock.wall(2.0),
+            min_battery_percent=self.fleet.min_battery_percent,
+            flown_flavors=set(CONTROL_MODES),
+        )
 
     async def _preflight(self, present: list[Slot]) -> None:
         if len(present) < 3:
             raise MissionError(f"only {len(present)} vehicle(s): the first three stations need 3")
 
         async def ask(slot: Slot) -> None:
-            # The autopilot's own obstacle message: ArduPilot reports DISTANCE_SENSOR sectors
-            # (and refuses an OBSTACLE_DISTANCE interval); a companion's lidar sends at its own.
-            rates = {
-                "LOCAL_POSITION_NED": 10.0,
-                # The heading body-frame scans (a companion's, ArduPilot's sectors) turn by.
-                "ATTITUDE": max(5.0, self.mission.sensor.rate_hz),
-                slot.vehicle.autopilot.obstacle_message: self.mission.sensor.rate_hz,
-                "EXTENDED_SYS_STATE": 2.0,
-                "SYS_STATUS": 1.0,
-                # GPS-denied: unused, and decoding them for a whole fleet costs the links' time.
-                "GLOBAL_POSITION_INT": 0.0,
-                "GPS_RAW_INT": 0.0,
-                **slot.vehicle.autopilot.preflight_rates,
-            }
+            rates = preflight.stream_rates(slot.vehicle.autopilot, self.mission.sensor.rate_hz)
             try:
                 await slot.vehicle.request_rates(rates)
             except (BridgeError, ValueError) as exc:  # the defaults may do: note and go on
                 self.log_event("gcs", "rates_not_set", slot.sysid, error=str(exc))
 
         await asyncio.gather(*(ask(s) for s in present))
+        asking: dict[int, asyncio.Task] = {}
         start = time.monotonic()
         deadline = start + self.clock.wall(self.fleet.timeouts.preflight_s)
         next_report = start + PREFLIGHT_REPORT_S
@@ -747,8 +537,17 @@ class Supervisor:
                 break
             if now >= next_report:  # e.g. SITL's EKF warming up for ~40 s: say what for
                 next_report = now + PREFLIGHT_REPORT_S
-                self.say(_preflight_progress(failing, now - start, deadline - now))
+                self.say(preflight.progress_line(failing, now - start, deadline - now))
+                # A lossy link may have dropped a rate request (REQUEST_DATA_STREAM has no
+                # ACK): ask again those still waiting, without holding up this loop.
+                for slot in present:
+                    if slot.sysid in failing and (
+                        slot.sysid not in asking or asking[slot.sysid].done()
+                    ):
+                        asking[slot.sysid] = self._spawn(ask(slot), f"rates {slot.sysid}")
             await asyncio.sleep(0.1)
+        for task in asking.values():
+            task.cancel()
         for slot in present:
             self.log_event(
                 "gcs", "preflight", slot.sysid, ok=not problems[slot.sysid],
@@ -762,7 +561,9 @@ class Supervisor:
         if heard:
             self.say(
                 "gcs run: obstacle ranges from "
-                + "; ".join(f"{src} (sysid {_id_ranges(ids)})" for src, ids in heard.items())
+                + "; ".join(
+                    f"{src} (sysid {preflight.id_ranges(ids)})" for src, ids in heard.items()
+                )
             )
         if failing:
             lines = "\n".join(f"  sysid {k}: {'; '.join(p)}" for k, p in failing.items())
@@ -788,7 +589,10 @@ class Supervisor:
             "kernels: a minute or more)"
         )
         loop = asyncio.get_running_loop()  # starting a process takes a second: off the loop
-        self.engine = await loop.run_in_executor(None, EngineProcess, self.mission, start)
+        try:
+            self.engine = await loop.run_in_executor(None, EngineProcess, self.mission, start)
+        except EngineStartError as exc:
+            raise MissionError(str(exc)) from None
         for uav in self.engine.first_three:
             ready[uav].first_three = True
         self.safety = SetpointSafety(

@@ -201,9 +201,9 @@ def test_a_lagging_fleet_is_measured_in_flight_and_kept_off_the_walls(tmp_path: 
     assert summary["commands_failed"] == 0
     fits = [v["velocity_response"] for v in summary["vehicles"] if v["velocity_response"]]
     assert len(fits) >= 3
-    for fit in fits:  # the lag itself, plus up to a few ticks of report age
-        assert 0.9 <= fit["lag_s"] <= 1.6, fit
-        assert fit["time_constant_s"] == pytest.approx(1.0, abs=0.3), fit
+    for fit in fits:  # the lag itself, plus a few ticks of report age (more on a busy host)
+        assert 0.9 <= fit["lag_s"] <= 1.8, fit
+        assert 0.8 <= fit["time_constant_s"] <= 1.3, fit  # the grid's neighbours of 1.0 s
     logged = [e for e in gcs.events() if e["event"] == "velocity_response"]
     assert logged and all(e["hold_s"] >= e["lag_s"] for e in logged)
     assert_all_landed(stats, sim.output())

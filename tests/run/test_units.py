@@ -175,7 +175,7 @@ def test_tag_out_of_reach_is_dropped_and_found_again() -> None:
 
 
 def test_preflight_progress_says_who_waits_for_what() -> None:
-    from gcs.mission import _preflight_progress
+    from gcs.preflight import progress_line as _preflight_progress
 
     line = _preflight_progress(
         {
