@@ -11,8 +11,6 @@ import argparse
 import importlib
 import sys
 
-from sim_vehicle.world import ScenarioError
-
 # name → (module, one-line help)
 SUBCOMMANDS = {
     "simulate": ("gcs.simulate_cli", "run the deployment law headless on simulated point masses"),
@@ -20,18 +18,25 @@ SUBCOMMANDS = {
     "scenarios": ("gcs.scenarios_cli", "list bundled scenarios, or every scenario parameter"),
     "run": ("gcs.run_cli", "deploy a real or simulated fleet from a fleet file over MAVLink"),
     "demo": ("gcs.demo", "78 simulated vehicles on the paper scenario, flown by gcs run"),
+    "control": ("gcs.control_cli", "pause, resume, land or abort a running gcs run"),
     "report": ("gcs.report", "draw the figures of a gcs run directory"),
     "sitl": ("gcs.sitl", "start N ArduPilot or PX4 SITL instances, write their fleet"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``only``, just that subcommand's module is imported (the
+    others are listed, not loaded): ``gcs control`` answers in a fraction of a second, not the
+    seconds numpy, numba and shapely take to import."""
     parser = argparse.ArgumentParser(
         prog="gcs",
         description="FireField ground station: deploy UAVs as UWB base stations, locate tags.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, summary) in SUBCOMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=summary)
+            continue
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=summary, description=module.__doc__)
         module.add_arguments(p)
@@ -40,10 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    args = build_parser(chosen).parse_args(argv)
     try:
         return int(args._run(args) or 0)
-    except ScenarioError as exc:
+    except Exception as exc:
+        # Not imported, never raised: the scenario model loads only for the commands using it.
+        world = sys.modules.get("sim_vehicle.world")
+        if world is None or not isinstance(exc, world.ScenarioError):
+            raise
         print(f"gcs {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -263,6 +263,7 @@ class DeploymentEngine:
         self._progress: dict[int, tuple[float, float]] = {}  # UAV → (best distance, since)
         self._returning_since: dict[int, float] = {}  # spare → when it was sent home
         self._regained_spare = False  # a UAV came back to EXPLORE (see on_regained)
+        self._spares_home_requested = False  # see request_spares_home
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -345,6 +346,10 @@ class DeploymentEngine:
             self.log(t, "uav_regained", uav)
             self._regained_spare = True
 
+    def request_spares_home(self) -> None:
+        """At the next tick, send every explorer (a UAV with no site) to its home slot."""
+        self._spares_home_requested = True
+
     def on_lost(self, uav: int, t: float) -> None:
         """The vehicle stopped answering: the law goes on without it, its site is re-planned."""
         site = self.site_of[uav]
@@ -367,6 +372,9 @@ class DeploymentEngine:
             self._advance_plan(t, positions)
         if self._regained_spare and self.plan_complete and self._planning is None:
             self._regained_spare = False
+            self._send_spares_home(t, positions)
+        if self._spares_home_requested:  # the operator's call: exploration stops here
+            self._spares_home_requested = False
             self._send_spares_home(t, positions)
         airborne = np.nonzero(_AIRBORNE[self.code])[0]
         if airborne.size == 0:

@@ -52,6 +52,7 @@ class TickInput:
     regained: list[int]
     #: (M,) whether each scan's hits are localized (``gcs.scans``); None: all are.
     scan_localized: np.ndarray | None = None
+    spares_home: bool = False  # the operator asked: explorers not needed go home now
 
 
 @dataclass
@@ -84,6 +85,8 @@ class EngineWorker:
             e.on_lost(uav, inp.t)
         for uav in inp.regained:
             e.on_regained(uav, inp.t)
+        if inp.spares_home:
+            e.request_spares_home()
         if len(inp.scan_uavs):
             e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
         cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)

@@ -69,6 +69,7 @@ from . import preflight, rundir
 from .deployment import AIRBORNE, FLYING, Phase
 from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
 from .fleet import FleetFile, UwbEntry, VehicleEntry
+from .operator import ControlChannel
 from .response import ResponseIdentifier
 from .safety import SetpointSafety
 from .scans import engine_scan, resample_scan
@@ -267,6 +268,13 @@ class Supervisor:
         self.idle_since: float | None = None
         self._shaped_at = -math.inf
         self.settled_at: float | None = None
+        # Operator control (gcs.operator): a pause stops the law's clock, not the run's.
+        self.paused_since: float | None = None  # mission time
+        self.paused_total = 0.0
+        self._resumed = asyncio.Event()
+        self._resumed.set()
+        self._spares_home_requested = False
+        self.control = ControlChannel(run_dir.path, self._on_operator, self._log_operator)
 
     # ----- logging ---------------------------------------------------------------------------
     def log_event(self, source: str, kind: str, sysid: int | None = None, **detail: Any) -> None:
@@ -337,6 +345,7 @@ class Supervisor:
             loop.add_signal_handler(sig, self._on_signal, sig)
         self.run_dir.write_json("run.json", self._run_info())
         exit_code, reason = 1, "not started"
+        await self.control.start()
         try:
             await self._until_stopped(self._connect())
             present = await self._until_stopped(self._wait_for_vehicles())
@@ -362,6 +371,7 @@ class Supervisor:
                 loop.remove_signal_handler(sig)
                 loop.add_signal_handler(sig, self._on_signal_during_shutdown)
             summary = await self._shutdown(exit_code, reason)
+            await self.control.close()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
         return RunResult(summary["exit_code"], summary["exit_reason"], summary)
@@ -732,9 +742,94 @@ class Supervisor:
         self._pending_landed.append((slot.uav, position, self._engine_time()))
         self.log_event("gcs", "station_in_place", slot.sysid, position=position.round(3).tolist())
 
+    # ----- operator control (gcs/operator.py) -------------------------------------------------
+    def _log_operator(self, **detail: Any) -> None:
+        self.log_event("operator", "command", detail.pop("sysid", None), **detail)
+
+    async def _on_operator(self, request: dict[str, Any]) -> dict[str, Any]:
+        command = request["command"]
+        if command == "status":
+            return {"ok": True} | self._status()
+        if command == "abort":
+            self.say("gcs run: operator abort; landing every airborne vehicle where it is")
+            if self.outcome is None:
+                self.outcome = (3, "operator abort")
+            self.stop_reason = "operator abort"
+            self.stop.set()
+            return {"ok": True}
+        if self.deploy_start is None:
+            return {"ok": False, "reason": "the deployment has not started"}
+        if command == "pause":
+            if self.paused_since is not None:
+                return {"ok": False, "reason": "already paused"}
+            self.paused_since = self.clock.now()
+            self._resumed.clear()
+            self._shape_setpoints()  # hover now, not at the next tick
+            self.say("gcs run: paused by the operator: every steered vehicle hovers")
+            return {"ok": True, "engine_t": round(self._engine_time(), 3)}
+        if command == "resume":
+            if self.paused_since is None:
+                return {"ok": False, "reason": "not paused"}
+            self.paused_total += self.clock.now() - self.paused_since
+            self.paused_since = None
+            self._resumed.set()
+            self.say("gcs run: resumed by the operator")
+            return {"ok": True, "engine_t": round(self._engine_time(), 3)}
+        if command == "spares-home":
+            self._spares_home_requested = True
+            return {"ok": True}
+        targets = self.uavs if command == "land-all" else [self.by_sysid.get(request["sysid"])]
+        if targets == [None]:
+            return {"ok": False, "reason": f"no vehicle with sysid {request['sysid']}"}
+        airborne = [s for s in targets if s.state in (SlotState.FLYING, SlotState.LAUNCHING)]
+        if not airborne:
+            states = ", ".join(f"{s.sysid}: {s.state.value}" for s in targets)
+            return {"ok": False, "reason": f"no vehicle airborne under the GCS ({states})"}
+        for slot in airborne:
+            if slot.uav is not None:
+                self._pending_lost.append(slot.uav)  # the plan goes on without it
+            self._start_landing(slot, "operator")
+        return {"ok": True, "landing": [s.sysid for s in airborne]}
+
+    async def _wait_resumed(self) -> bool:
+        """Wait out a pause; False if the time limit (which a pause does not stop) ran out."""
+        while not self._resumed.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._resumed.wait(), 0.5)
+            if self.clock.now() - self.deploy_start > self.time_limit_s:
+                reason = f"time limit {self.time_limit_s:g} s reached while paused"
+                self.log_event("gcs", "objective_failed", None, reason=reason)
+                self.say(f"gcs run: {reason}; landing the fleet")
+                self.outcome = (1, reason)
+                self.stop.set()
+                return False
+        return True
+
+    def _status(self) -> dict[str, Any]:
+        phases = list(self.output.phase) if self.output is not None else []
+        return {
+            "paused": self.paused_since is not None,
+            "engine_t": round(self._engine_time(), 3),
+            "vehicles": [
+                {
+                    "sysid": s.sysid,
+                    "state": s.state.value,
+                    "phase": phases[s.uav].value
+                    if phases is not None and s.uav is not None
+                    else None,
+                    "speed_m_s": round(float(np.hypot(*s.velocity[:2])), 3),
+                }
+                for s in self.slots
+            ],
+        }
+
     # ----- setpoints -------------------------------------------------------------------------
     def _engine_time(self) -> float:
-        return 0.0 if self.deploy_start is None else self.clock.now() - self.deploy_start
+        """The law's clock: mission time since the first tick, less the time spent paused."""
+        if self.deploy_start is None:
+            return 0.0
+        now = self.clock.now() if self.paused_since is None else self.paused_since
+        return now - self.deploy_start - self.paused_total
 
     async def _setpoint_loop(self) -> None:
         """Compose every flying vehicle's setpoint at the tick rate: the law's horizontal
@@ -751,8 +846,10 @@ class Supervisor:
         altitude hold."""
         self._shaped_at = time.monotonic()
         out = self.output
-        fresh = out is not None and time.monotonic() - self.output_wall <= self.clock.wall(
-            self.fleet.setpoint_stale_s
+        fresh = (
+            out is not None
+            and self.paused_since is None
+            and time.monotonic() - self.output_wall <= self.clock.wall(self.fleet.setpoint_stale_s)
         )
         steered: list[Slot] = []
         desired: list[tuple[float, float]] = []
@@ -871,6 +968,10 @@ class Supervisor:
         k = 0
         previous_t = None
         while True:
+            if not self._resumed.is_set():
+                if not await self._wait_resumed():
+                    return
+                start, k, previous_t = loop.time(), 0, None
             due = start + k * period
             delay = due - loop.time()
             if delay > 0:
@@ -937,8 +1038,10 @@ class Supervisor:
             self._pending_lost,
             self._pending_regained,
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
+            self._spares_home_requested,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
+        self._spares_home_requested = False
         return inp
 
     def _apply(self, out: TickOutput, t: float) -> None:
