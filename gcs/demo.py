@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--view", choices=("auto", "live", "lines", "none"), default="auto", help="as gcs run"
     )
+    from . import web
+
+    web.add_arguments(parser)
 
 
 def demo_scenario(ref: str, out: Path) -> Path:
@@ -133,6 +136,10 @@ def run(args: argparse.Namespace) -> int:
                 exit_when_deployed=True,
                 time_limit=None,
                 view=args.view,
+                web=args.web,
+                no_web=args.no_web,
+                web_token=args.web_token,
+                web_rate=args.web_rate,
             )
         )
     finally:

@@ -69,7 +69,7 @@ from vehicle_bridge import (
     Vehicle,
 )
 
-from . import rundir
+from . import layers, rundir
 from .deployment import AIRBORNE, FLYING, DeploymentEngine, Phase, warm_up
 from .fleet import FleetFile, UwbEntry, VehicleEntry
 from .safety import SetpointSafety
@@ -184,6 +184,7 @@ class TickInput:
     regained: list[int]
     #: (M,) whether each scan's hits are localized (``gcs.scans``); None: all are.
     scan_localized: np.ndarray | None = None
+    want_map: bool = False  # answer with a belief snapshot (gcs.layers)
 
 
 @dataclass
@@ -198,6 +199,7 @@ class TickOutput:
     belief_cover: float
     step_s: float
     exploration_starved: bool = False
+    belief: layers.BeliefSnapshot | None = None
 
 
 class EngineWorker:
@@ -233,6 +235,7 @@ class EngineWorker:
             e.belief_cover_fraction(),
             time.perf_counter() - start,
             e.exploration_starved,
+            layers.snapshot(e, inp.t) if inp.want_map else None,
         )
 
 
@@ -425,6 +428,7 @@ class Supervisor:
         self._traj_t: list[float] = []
         self._traj_pos: list[np.ndarray] = []
         self._traj_phase: list[np.ndarray] = []
+        self.beliefs: list[layers.BeliefSnapshot] = []  # the map as learned, for a replay
         self.wall_start = time.monotonic()
         self.cover_reported = False
         self.idle_since: float | None = None
@@ -1099,6 +1103,7 @@ class Supervisor:
             self._pending_lost,
             self._pending_regained,
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
+            not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
         return inp
@@ -1107,6 +1112,8 @@ class Supervisor:
         previous = self.output
         self.output = out
         self.output_wall = time.monotonic()
+        if out.belief is not None:
+            self.beliefs.append(out.belief)
         for event in out.events:
             sysid = self.uavs[event.uav].sysid if event.uav is not None else None
             self.log_event(
@@ -1337,6 +1344,7 @@ class Supervisor:
                 np.array(self.tick_times),
                 np.array(self.step_times),
             )
+        layers.write(self.run_dir.path / "belief.npz", self.beliefs)
         if self.uwb is not None:
             self.uwb.close()
         if self.net is not None:

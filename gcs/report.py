@@ -41,11 +41,20 @@ def write_simulation_figures(world: World, result, out: Path) -> list[Path]:
 def add_arguments(parser) -> None:
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a gcs run directory")
     parser.add_argument("--out", type=Path, help="where to write figures (default RUN_DIR)")
+    from . import web
+
+    web.add_arguments(parser, live=False)
+    parser.add_argument("--screenshot", type=Path, metavar="PNG", help="photograph the replay")
+    parser.add_argument("--at", type=float, metavar="T", help="with --screenshot: engine time, s")
 
 
 def run(args) -> int:
     import sys
 
+    if args.web is not None or args.screenshot is not None:
+        from .web.replay import serve_replay
+
+        return serve_replay(args)
     try:
         paths = write_run_figures(args.run_dir, args.out or args.run_dir)
     except RunDirError as exc:

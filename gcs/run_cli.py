@@ -61,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="live terminal view, periodic lines, or nothing (auto: live on a terminal)",
     )
+    from . import web
+
+    web.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,9 +111,16 @@ async def _run(fleet, world, mission, run_dir: RunDir, args: argparse.Namespace,
     viewer = None
     if view != "none":
         viewer = asyncio.create_task(LiveView(supervisor, tty=view == "live").run())
+    server = None
+    if not getattr(args, "no_web", True):
+        from .web.live import serve
+
+        server = await serve(supervisor, args)
     try:
         return await supervisor.run()
     finally:
+        if server is not None:
+            await server.close()
         if viewer is not None:
             viewer.cancel()
             with contextlib.suppress(asyncio.CancelledError):

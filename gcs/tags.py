@@ -58,6 +58,8 @@ class TagEstimate:
     fix_hdop: float | None
     anchors: int  # anchors with a fresh range
     los_anchors: int  # of which hinted LOS
+    #: the tracker's position covariance (xx, xy, yy), m²: the live page's error ellipse
+    covariance: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -72,6 +74,7 @@ class TagEstimate:
             "fix_hdop": None if self.fix_hdop is None else round(self.fix_hdop, 3),
             "anchors": self.anchors,
             "los_anchors": self.los_anchors,
+            "cov": None if self.covariance is None else [round(v, 4) for v in self.covariance],
         }
 
 
@@ -222,7 +225,8 @@ class TagPositioning:
                     self.ranges_used += 1
         state.last_time = t
         p, v = tracker.position, tracker.velocity
-        std = math.sqrt(max(float(np.linalg.eigvalsh(tracker.covariance[:2, :2]).max()), 0.0))
+        cov = tracker.covariance[:2, :2]
+        std = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
         if std > LOST_STD_M:  # out of the stations' reach: say nothing rather than guess
             state.tracker = None
             self.estimates.pop(tag, None)
@@ -237,6 +241,7 @@ class TagPositioning:
             hdop,
             count,
             los,
+            (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])),
         )
 
 
