@@ -133,6 +133,7 @@
   }
   function seek(t) {
     replayT = t;
+    $("slider").value = t;
     wanted = t;
     if (!pending) fetchFrame();
   }
