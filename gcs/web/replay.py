@@ -132,8 +132,12 @@ class ReplaySource:
         first = int(np.searchsorted(self.t, t_k - TRAIL_S))
         step = max(1, (k - first) // 15)  # about 15 points of trail
         vehicles = []
+        # Heading, not recorded: the direction of travel over the last few ticks.
+        moved = self.position[k, :, :2] - self.position[max(k - 3, 0), :, :2]
         for i, sysid in enumerate(self.sysids):
             x, y, z = self.position[k, i]
+            dx, dy = moved[i]
+            heading = math.atan2(dx, dy) if math.hypot(dx, dy) > 0.05 else None
             trail = self.position[first : k + 1 : step, i, :2]
             trail = trail[np.isfinite(trail).all(axis=1)]
             vehicles.append(
@@ -145,7 +149,7 @@ class ReplaySource:
                     "x": _finite(x),
                     "y": _finite(y),
                     "z": _finite(z),
-                    "heading": None,
+                    "heading": None if heading is None else round(heading, 3),
                     "hb": None,
                     "link": None,
                     "trail": np.round(trail, 2).tolist(),

@@ -37,6 +37,7 @@ MAX_CLIENTS = 16  # each costs a send per frame: bound the GCS's share
 MAX_INPUT_BYTES = 4096  # a read-only page sends nothing; anything larger closes the client
 LOGGED_INPUTS = 5  # per client: a hostile client must not flood the event log
 COOKIE = "ff_token"
+STATS_PERIOD_S = 5.0  # wall s between web_stats events (the benchmark reads them)
 ASSETS = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css"}
 
 
@@ -128,11 +129,12 @@ class WebServer:
         self.port = port
         self.token = token_for(host, token)
         self.rate_hz = rate_hz
-        self.on_event = on_event or (lambda kind, **detail: None)
+        self._on_event = on_event
         self.clients: set[_Client] = set()
         self.frames = 0
         self.refused = 0
         self.ignored_inputs = 0
+        self.cpu_s = 0.0  # the broadcaster's own CPU: building and serialising frames
         self._runner: web.AppRunner | None = None
         self._broadcaster: asyncio.Task | None = None
         self._static_text = ""
@@ -179,8 +181,10 @@ class WebServer:
     async def _broadcast(self) -> None:
         period = 1.0 / self.rate_hz
         map_seen: dict[_Client, int] = {}
+        next_stats = time.monotonic() + STATS_PERIOD_S
         while True:
             started = time.monotonic()
+            cpu0 = time.thread_time()  # the loop's thread: this block never yields
             if self.clients:
                 try:
                     frame = json.dumps({"type": "frame", **self.source.frame()})
@@ -200,7 +204,31 @@ class WebServer:
                     log.exception("web frame failed")
                 for gone in set(map_seen) - self.clients:
                     del map_seen[gone]
+            self.cpu_s += time.thread_time() - cpu0
+            if started >= next_stats:
+                next_stats = started + STATS_PERIOD_S
+                self.on_event("web_stats", **self.stats())
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+
+    def on_event(self, kind: str, **detail: Any) -> None:
+        """Tell the owner (the GCS's event log); a failing callback never stops the server."""
+        if self._on_event is None:
+            return
+        try:
+            self._on_event(kind, **detail)
+        except Exception:
+            log.exception("web: event %s not recorded", kind)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "clients": len(self.clients),
+            "frames": self.frames,
+            "cpu_s": round(self.cpu_s, 4),
+            "sent": sum(c.sent for c in self.clients),
+            "dropped": sum(c.dropped for c in self.clients),
+            "refused": self.refused,
+            "ignored_inputs": self.ignored_inputs,
+        }
 
     # ----- HTTP ----------------------------------------------------------------------------
     def _authorised(self, request: web.Request) -> bool:
@@ -237,7 +265,8 @@ class WebServer:
     async def _websocket(self, request: web.Request) -> web.StreamResponse:
         if len(self.clients) >= MAX_CLIENTS:
             return web.Response(status=503, text="too many viewers\n")
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_INPUT_BYTES)
+        # No per-message deflate: the GCS's CPU is worth more than a LAN's bandwidth.
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_INPUT_BYTES, compress=False)
         await ws.prepare(request)
         client = _Client(ws)
         client.offer("static", self._static_text)
@@ -266,4 +295,6 @@ class WebServer:
             data = msg.data
             what = repr(data[:80]) if isinstance(data, str | bytes) else repr(data)[:80]
             log.warning("web: ignored %s input from %s: %s", msg.type.name, request.remote, what)
-            self.on_event("web_input_ignored", peer=request.remote, kind=msg.type.name, data=what)
+            self.on_event(
+                "web_input_ignored", peer=request.remote, frame_type=msg.type.name, data=what
+            )

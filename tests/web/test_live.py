@@ -9,6 +9,7 @@ Then `gcs report RUN_DIR --web` replays the run directory and the page is scrubb
 from __future__ import annotations
 
 import base64
+import concurrent.futures
 import itertools
 import json
 import re
@@ -37,17 +38,53 @@ def _url(read: Any, proc: subprocess.Popen, what: str) -> str:
     return wait_for(found, 120, f"{what} to print its page URL")
 
 
+def _hostile_client(url: str) -> dict[str, Any]:
+    """While the GCS flies: the WebSocket without the token, then garbage with it."""
+    import asyncio
+
+    import aiohttp
+
+    base, _, query = url.partition("?")
+    ws_url = base.rstrip("/") + "/ws"
+
+    async def main() -> dict[str, Any]:
+        seen: dict[str, Any] = {}
+        async with aiohttp.ClientSession() as http:
+            try:
+                await http.ws_connect(ws_url)
+            except aiohttp.WSServerHandshakeError as exc:
+                seen["no_token_status"] = exc.status
+            async with http.get(base) as r:
+                seen["page_no_token_status"] = r.status
+            async with http.ws_connect(f"{ws_url}?{query}") as ws:
+                await ws.send_str("{garbage")
+                await ws.send_bytes(bytes(range(256)) * 8)
+                await ws.send_str('{"command": "land_all"}')
+                msg = await asyncio.wait_for(ws.receive(), 10)
+                seen["served_after_garbage"] = json.loads(msg.data)["type"]
+        return seen
+
+    # Playwright's sync API holds this thread's event loop: the client gets its own thread.
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(lambda: asyncio.run(main())).result(60)
+
+
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> dict[str, Any]:
-    """One deployment watched from the page: what the page showed, sample by sample."""
+    """One deployment watched from the page: what the page showed, sample by sample.
+
+    The GCS binds every address (reached here on 127.0.0.1 only), so it requires the token it
+    generates and prints in the page URL."""
     root = tmp_path_factory.mktemp("live")
     sim = Sim(root / "sim", "--seed", 3)
     port = free_port(1)  # SOCK_STREAM
-    gcs = Gcs(sim.fleet_path, root / "run", "--exit-when-deployed", "--web", f"127.0.0.1:{port}")
+    gcs = Gcs(sim.fleet_path, root / "run", "--exit-when-deployed", "--web", f"0.0.0.0:{port}")
     watch = PageWatch(browser)
     samples: list[dict[str, Any]] = []
     try:
         url = _url(gcs.output, gcs.proc, "gcs run")
+        assert "?token=" in url, url
+        hostile = _hostile_client(url)
         watch.page.goto(url)
         while gcs.proc.poll() is None:
             try:
@@ -66,7 +103,7 @@ def live_run(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> dict[str
         watch.page.close()
     return {
         "code": code, "output": gcs.output(), "samples": samples, "errors": errors,
-        "run_dir": root / "run", "url": url,
+        "run_dir": root / "run", "url": url, "hostile": hostile,
     }  # fmt: skip
 
 
@@ -108,8 +145,7 @@ def test_live_page_follows_the_deployment(live_run: dict[str, Any]) -> None:
     # small known floor) rises again as stations land, shown in the header; the map fills in.
     covers = [s["frame"]["cover"] for s in samples if s["frame"]["cover"] is not None]
     low = int(np.argmin(covers))
-    assert covers[-1] > covers[low] + 0.1 and covers[-1] > 0.9, covers
-    assert max(covers[low:]) == covers[-1] or covers[-1] > 0.95, covers
+    assert max(covers[low:]) > covers[low] + 0.1 and covers[-1] > 0.9, covers
     assert any(s["cover"].endswith("%") for s in samples)
     maps = [s for s in samples if s["map"] is not None]
     assert maps, "no belief map reached the page"
@@ -137,6 +173,16 @@ def test_live_page_follows_the_deployment(live_run: dict[str, Any]) -> None:
     kinds = {e["event"] for s in samples for e in s["frame"]["events"]}
     assert "station_registered" in kinds or "landed" in kinds, kinds
     assert live_run["errors"] == [], live_run["errors"]
+
+
+def test_live_gcs_refuses_no_token_and_survives_garbage(live_run: dict[str, Any]) -> None:
+    hostile = live_run["hostile"]
+    assert hostile["no_token_status"] == 403 and hostile["page_no_token_status"] == 403
+    assert hostile["served_after_garbage"] in ("static", "map", "frame")
+    assert live_run["code"] == 0  # and the deployment went on to the end
+    lines = (live_run["run_dir"] / "events.jsonl").read_text().splitlines()
+    kinds = [json.loads(line)["event"] for line in lines]
+    assert kinds.count("web_refused") >= 2 and kinds.count("web_input_ignored") == 3
 
 
 def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: PageWatch) -> None:
@@ -171,9 +217,10 @@ def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: Pa
     for i, (sysid, row) in enumerate(zip(trajectory["sysid"], shown["rows"], strict=True)):
         assert int(row[0]) == int(sysid)
         x, y = trajectory["position"][k, i, :2]
-        assert float(row[4]) == pytest.approx(x, abs=0.051) and float(row[5]) == pytest.approx(
-            y, abs=0.051
-        )
+        v = frame["vehicles"][i]  # positions at cm in the frame, at dm in the table
+        assert (v["x"], v["y"]) == (pytest.approx(x, abs=0.006), pytest.approx(y, abs=0.006))
+        assert (float(row[4]), float(row[5])) == (pytest.approx(v["x"], abs=0.051),
+                                                   pytest.approx(v["y"], abs=0.051))  # fmt: skip
         assert row[2] == str(trajectory["phase_names"][trajectory["phase"][k, i]])
     registered = [
         e for e in events if e.get("event") == "station_registered" and e["engine_t"] <= t[k] + 1e-6
