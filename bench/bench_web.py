@@ -76,7 +76,8 @@ def _late_share(run_dir: Path, windows: list[tuple[float, float]]) -> list[float
     return out
 
 
-def real_run() -> dict[str, object]:
+def real_run(screenshot: Path | None = None) -> dict[str, object]:
+    """``screenshot``: also save the first page, mid-deployment, as a PNG there."""
     from playwright.sync_api import sync_playwright
 
     from gcs.web.screenshot import CHROMIUM_ARGS, chromium_path
@@ -125,7 +126,8 @@ def real_run() -> dict[str, object]:
             mark()
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
-                pages = [browser.new_context().new_page() for _ in range(2)]
+                size = {"width": 1600, "height": 1000}
+                pages = [browser.new_context(viewport=size).new_page() for _ in range(2)]
                 for page in pages:
                     page.goto(f"http://127.0.0.1:{port}/")
                 for page in pages:
@@ -135,6 +137,8 @@ def real_run() -> dict[str, object]:
                 mark()
                 time.sleep(WINDOW_S)
                 mark()
+                if screenshot is not None:  # after the window: it costs the browser, not us
+                    pages[0].screenshot(path=str(screenshot))
                 chrome1 = _browser_cpu_s(gcs.pid, sim.pid)
                 frames1 = [page.evaluate("ff.frames") for page in pages]
                 browser.close()

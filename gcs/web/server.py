@@ -205,7 +205,7 @@ class WebServer:
                 for gone in set(map_seen) - self.clients:
                     del map_seen[gone]
             self.cpu_s += time.thread_time() - cpu0
-            if started >= next_stats:
+            if started >= next_stats and self.clients:  # idle, it says nothing: no news
                 next_stats = started + STATS_PERIOD_S
                 self.on_event("web_stats", **self.stats())
             await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))

@@ -27,6 +27,7 @@ from tests.web.helpers import PageWatch
 
 URL = re.compile(r"(?:live plan view|replay of \S+) at (http://\S+)")
 SAMPLE_S = 0.4
+RUN_LIMIT_S = 400.0  # wall s: the run takes about 40 here; a slow shared host gets 10 times
 
 
 def _url(read: Any, proc: subprocess.Popen, what: str) -> str:
@@ -86,7 +87,9 @@ def live_run(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> dict[str
         assert "?token=" in url, url
         hostile = _hostile_client(url)
         watch.page.goto(url)
+        deadline = time.monotonic() + RUN_LIMIT_S
         while gcs.proc.poll() is None:
+            assert time.monotonic() < deadline, f"gcs run still going:\n{gcs.output()}"
             try:
                 samples.append(watch.state() | {"wall": time.monotonic()})
             except Exception:  # the page may be reconnecting as the run ends
