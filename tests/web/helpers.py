@@ -23,6 +23,7 @@ class PageWatch:
                 rows: Array.from(document.querySelectorAll('#fleet tbody tr')).map(
                     (tr) => Array.from(tr.cells).map((c) => c.textContent)),
                 stations: document.getElementById('stations').textContent,
+                connected: document.getElementById('conn').textContent === 'connected',
                 cover: document.getElementById('cover').textContent,
                 tags: Array.from(document.querySelectorAll('#tags [data-tag]')).map(
                     (d) => d.dataset.state),

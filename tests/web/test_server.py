@@ -216,3 +216,20 @@ def test_a_browser_that_never_reads_costs_frames_not_memory_or_time() -> None:
             await server.close()
 
     asyncio.run(main())
+
+
+def test_no_browser_is_a_clear_failure(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from gcs.web.screenshot import BrowserMissingError, chromium_path
+
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(BrowserMissingError, match="apt-get install -y chromium"):
+        chromium_path()
+
+
+def test_cli_errors_exit_2(tmp_path) -> None:
+    from tests.e2e.helpers import run_gcs
+
+    result = run_gcs("report", tmp_path, "--web", "127.0.0.1:0")
+    assert result.returncode == 2 and "not a complete gcs run directory" in result.stderr
+    result = run_gcs("run", "--fleet", tmp_path / "fleet.yaml", "--web", "here:there")
+    assert result.returncode == 2 and "port 'there' is not a number" in result.stderr
