@@ -10,6 +10,7 @@ learned.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -52,7 +53,8 @@ def snapshot(engine: DeploymentEngine, t: float) -> BeliefSnapshot:
 
 
 def write(path: Path, snapshots: list[BeliefSnapshot]) -> None:
-    """``belief.npz``: ``t`` (K,), ``codes`` (K, ny, nx), ``cover`` (K,), ``code_names``."""
+    """``belief.npz``: ``t`` (K,), ``codes`` (K, ny, nx), ``cover`` (K,), ``code_names``,
+    ``sites`` (K,) each snapshot's sites as JSON ``[[x, y, status, uav], ...]``."""
     if not snapshots:
         return
     np.savez_compressed(
@@ -61,4 +63,5 @@ def write(path: Path, snapshots: list[BeliefSnapshot]) -> None:
         codes=np.stack([s.codes for s in snapshots]),
         cover=np.array([s.cover for s in snapshots]),
         code_names=np.array(CODE_NAMES),
+        sites=np.array([json.dumps(s.sites) for s in snapshots]),
     )

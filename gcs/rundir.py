@@ -11,7 +11,8 @@
                        scenario-frame m, ``phase`` (T, N) codes into ``phase_names``, ``sysid``;
                        per tick ``tick_latency_s`` (slot to answer) and ``engine_step_s``
 ``belief.npz``         the GCS's belief map once a mission second (``gcs.layers``): ``t`` (K,)
-                       engine s, ``codes`` (K, ny, nx) into ``code_names``, ``cover`` (K,)
+                       engine s, ``codes`` (K, ny, nx) into ``code_names``, ``cover`` (K,),
+                       ``sites`` (K,) JSON [[x, y, status, uav], ...]
 ``base_stations.json`` registered base stations in landing order
 ``summary.json``       the same keys as ``gcs simulate`` plus commands_sent, commands_failed,
                        late_ticks_fraction, and what happened to each vehicle

@@ -121,8 +121,22 @@ class ReplaySource:
             "cover": round(float(self.belief["cover"][k]), 4),
             "shape": list(codes.shape),
             "codes": encode_codes(codes),
-            "sites": [],  # not recorded: the registered stations are in the frame
+            "sites": self._sites(k),
         }
+
+    def _sites(self, k: int) -> list[dict[str, Any]]:
+        """Snapshot ``k``'s sites; the engine's UAV index is the trajectory's sysid order."""
+        if "sites" not in self.belief:  # recorded before sites were
+            return []
+        return [
+            {
+                "x": x,
+                "y": y,
+                "status": status,
+                "sysid": self.sysids[uav] if uav is not None and uav < len(self.sysids) else None,
+            }
+            for x, y, status, uav in json.loads(str(self.belief["sites"][k]))
+        ]
 
     def frame_at(self, t: float) -> dict[str, Any]:
         t = min(max(t, float(self.t[0])), float(self.t[-1]))

@@ -19,7 +19,7 @@ class PageWatch:
         return self.page.evaluate(
             """() => ({
                 frames: ff.frames, maps: ff.maps, drawn: ff.drawn, frame: ff.frame,
-                map: ff.map && {cover: ff.map.cover, codes: ff.map.codes},
+                map: ff.map && {cover: ff.map.cover, codes: ff.map.codes, sites: ff.map.sites},
                 rows: Array.from(document.querySelectorAll('#fleet tbody tr')).map(
                     (tr) => Array.from(tr.cells).map((c) => c.textContent)),
                 stations: document.getElementById('stations').textContent,

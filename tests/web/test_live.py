@@ -249,6 +249,11 @@ def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: Pa
     m = int(np.searchsorted(belief["t"], t[k] + 1e-9, side="right")) - 1
     assert frame["cover"] == pytest.approx(float(belief["cover"][m]), abs=1e-4)
     assert np.array_equal(_codes(shown), belief["codes"][m].ravel())
+    sites = json.loads(str(belief["sites"][m]))  # planned and committed: circles, assigned
+    assert [(x["x"], x["y"], x["status"]) for x in shown["map"]["sites"]] == [
+        (x, y, status) for x, y, status, _ in sites
+    ]
+    assert shown["drawn"]["sites"] == sum(status != "registered" for _, _, status, _ in sites)
     assert shown["drawn"]["vehicles"] == len(trajectory["sysid"])
     assert len(filtered) == len(registered) and all("station_registered" in x for x in filtered)
     assert watch.errors == [], watch.errors

@@ -248,7 +248,7 @@
         }
       }
       // Planned sites, and a dashed line to the vehicle assigned to each.
-      for (const site of (ff.map && !replaying() ? ff.map.sites : [])) {
+      for (const site of (ff.map ? ff.map.sites : [])) {
         if (site.status === "registered") continue;
         ctx.strokeStyle = site.status === "committed" ? "#c27dff" : "#4dd2ff";
         ctx.lineWidth = 1.5 * dpr;
