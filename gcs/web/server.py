@@ -237,8 +237,23 @@ class WebServer:
         given = request.query.get("token") or request.cookies.get(COOKIE) or ""
         return hmac.compare_digest(given.encode(), self.token.encode())
 
+    def _same_origin(self, request: web.Request) -> bool:
+        """Another site's page in the user's browser may open our WebSocket (browsers let it),
+        or reach a loopback server by a rebound DNS name: both carry a foreign Host/Origin."""
+        host = request.host.rsplit(":", 1)[0].strip("[]") if request.host else ""
+        if self.token is None and not is_loopback(host):
+            return False
+        origin = request.headers.get("Origin")
+        if origin is None or origin == "null":
+            return origin is None  # no Origin: not a browser's cross-site request
+        return origin.split("://", 1)[-1] == request.host
+
     @web.middleware
     async def _guard(self, request: web.Request, handler):
+        if not self._same_origin(request):
+            self.refused += 1
+            self.on_event("web_refused", path=request.path, peer=request.remote, why="origin")
+            return web.Response(status=403, text="FireField: foreign origin or host\n")
         if not self._authorised(request):
             self.refused += 1
             self.on_event("web_refused", path=request.path, peer=request.remote)

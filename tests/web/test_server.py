@@ -82,6 +82,31 @@ def test_loopback_needs_no_token() -> None:
     asyncio.run(main())
 
 
+def test_foreign_origin_and_host_are_refused() -> None:
+    """Another site's page opening our WebSocket, or a rebound DNS name for 127.0.0.1."""
+
+    async def main() -> None:
+        server = await _serve(StandIn(), "127.0.0.1")
+        base = f"http://127.0.0.1:{server.port}"
+        try:
+            async with aiohttp.ClientSession() as http:
+                with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+                    await http.ws_connect(base + "/ws", origin="http://evil.example")
+                assert refused.value.status == 403
+                async with http.get(
+                    base + "/", headers={"Host": f"evil.example:{server.port}"}
+                ) as r:
+                    assert r.status == 403
+                async with http.ws_connect(base + "/ws", origin=base) as ws:  # the page's own
+                    assert (await _first_frames(ws, 1))[0]["type"] == "static"
+                async with http.get(base + "/", headers={"Host": f"localhost:{server.port}"}) as r:
+                    assert r.status == 200
+        finally:
+            await server.close()
+
+    asyncio.run(main())
+
+
 def test_off_loopback_refuses_page_and_websocket_without_the_token() -> None:
     async def main() -> None:
         server = await _serve(StandIn(), "0.0.0.0")  # every address: reached here on loopback
