@@ -229,6 +229,10 @@ def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: Pa
         shown = watch.state()
         page.locator("#filter").fill("station_registered")  # the event log's filter
         filtered = page.locator("#events li").all_inner_texts()
+        page.locator("#play").click()  # play runs the clock on from there, pause stops it
+        page.wait_for_function(f"ff.replayT > {target} + 1", timeout=20_000)
+        page.locator("#play").click()
+        assert page.locator("#play").inner_text() == "play"
     finally:
         proc.terminate()
         proc.wait(30)
