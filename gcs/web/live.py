@@ -21,8 +21,7 @@ from .. import layers
 if TYPE_CHECKING:
     from ..mission import Supervisor
 
-EVENTS_KEPT = 300  # the newest events a frame can carry
-EVENTS_PER_FRAME = 60  # a client that drops frames may miss events in a burst, never the rest
+EVENTS_KEPT = 300  # the newest events a client that fell behind can still be sent
 TAG_LOST_S = 3.0  # wall s without an estimate: the tag is shown as lost
 
 
@@ -95,8 +94,11 @@ class EventTail:
                 self.seq += 1
                 self.rows.append(event_row(self.seq, record))
 
-    def newest(self, count: int = EVENTS_PER_FRAME) -> list[dict[str, Any]]:
-        return list(self.rows)[-count:]
+    def since(self, seq: int) -> list[dict[str, Any]]:
+        """The rows after ``seq`` (the newest EVENTS_KEPT at most)."""
+        if not self.rows or self.rows[-1]["seq"] <= seq:
+            return []
+        return [r for r in self.rows if r["seq"] > seq]
 
 
 class LiveSource:
@@ -110,6 +112,9 @@ class LiveSource:
 
     def map_version(self) -> int:
         return len(self.sup.beliefs)
+
+    def events_since(self, seq: int) -> list[dict[str, Any]]:
+        return self.events.since(seq)
 
     def map_frame(self) -> dict[str, Any] | None:
         if not self.sup.beliefs:
@@ -190,7 +195,6 @@ class LiveSource:
             "vehicles": vehicles,
             "stations": stations,
             "tags": tags,
-            "events": self.events.newest(),
         }
 
     @staticmethod

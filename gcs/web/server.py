@@ -50,6 +50,9 @@ class Source(Protocol):
 
     def map_frame(self) -> dict[str, Any] | None: ...
 
+    # Optional: ``events_since(seq)`` → the event rows after ``seq``, which each client gets
+    # as a delta of its own (see _Client.send_forever).
+
 
 def parse_bind(text: str) -> tuple[str, int]:
     """``HOST:PORT``, ``:PORT`` or ``HOST`` → (host, port); ValueError names the problem."""
@@ -92,6 +95,7 @@ class _Client:
         self.sent = 0
         self.dropped = 0
         self.inputs = 0
+        self.events_seq = 0  # the last event row this client was sent
 
     def offer(self, kind: str, text: str) -> None:
         if kind in self.latest:
@@ -99,7 +103,7 @@ class _Client:
         self.latest[kind] = text
         self.ready.set()
 
-    async def send_forever(self) -> None:
+    async def send_forever(self, events_since: Callable[[int], list] | None) -> None:
         while True:
             await self.ready.wait()
             self.ready.clear()
@@ -108,6 +112,12 @@ class _Client:
                 text = self.latest.pop(kind)
                 await self.ws.send_str(text)
                 self.sent += 1
+            # Events are a delta per client, sent when it is ready for more: a client that
+            # drops frames still gets every event the source keeps (its last few hundred).
+            rows = events_since(self.events_seq) if events_since is not None else None
+            if rows:
+                self.events_seq = rows[-1]["seq"]
+                await self.ws.send_str(json.dumps({"type": "events", "rows": rows}))
 
 
 class WebServer:
@@ -286,7 +296,8 @@ class WebServer:
         client = _Client(ws)
         client.offer("static", self._static_text)
         self.clients.add(client)
-        sender = asyncio.create_task(client.send_forever(), name="web send")
+        events_since = getattr(self.source, "events_since", None)
+        sender = asyncio.create_task(client.send_forever(events_since), name="web send")
         try:
             async for msg in ws:  # read-only: whatever comes is noted and dropped
                 if msg.type in (WSMsgType.TEXT, WSMsgType.BINARY):

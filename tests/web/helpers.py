@@ -24,6 +24,7 @@ class PageWatch:
                     (tr) => Array.from(tr.cells).map((c) => c.textContent)),
                 stations: document.getElementById('stations').textContent,
                 connected: document.getElementById('conn').textContent === 'connected',
+                events: Array.from(ff.events.values()).map((e) => e.event),
                 cover: document.getElementById('cover').textContent,
                 tags: Array.from(document.querySelectorAll('#tags [data-tag]')).map(
                     (d) => d.dataset.state),

@@ -188,8 +188,8 @@ def test_live_page_follows_the_deployment(live_run: dict[str, Any]) -> None:
     assert all(len(s["frame"]["stations"]) >= 3 for s in located)
 
     # Events reach the log, and nothing went wrong in the page.
-    kinds = {e["event"] for s in samples for e in s["frame"]["events"]}
-    assert "station_registered" in kinds or "landed" in kinds, kinds
+    kinds = {kind for s in samples for kind in s["events"]}
+    assert {"station_registered", "landed", "under_velocity_control"} <= kinds, kinds
     assert live_run["errors"] == [], live_run["errors"]
 
 

@@ -258,3 +258,36 @@ def test_cli_errors_exit_2(tmp_path) -> None:
     assert result.returncode == 2 and "not a complete gcs run directory" in result.stderr
     result = run_gcs("run", "--fleet", tmp_path / "fleet.yaml", "--web", "here:there")
     assert result.returncode == 2 and "port 'there' is not a number" in result.stderr
+
+
+def test_events_are_a_delta_per_client_and_none_is_lost() -> None:
+    """Events come as each client's own delta: 200 events in bursts, frames dropped or not,
+    every client gets each event once, in order."""
+
+    class WithEvents(StandIn):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rows: list[dict[str, Any]] = []
+
+        def events_since(self, seq: int) -> list[dict[str, Any]]:
+            return [r for r in self.rows if r["seq"] > seq]
+
+    async def main() -> None:
+        source = WithEvents()
+        server = await _serve(source, "127.0.0.1", rate_hz=20.0)
+        try:
+            url = f"http://127.0.0.1:{server.port}/ws"
+            async with aiohttp.ClientSession() as http, http.ws_connect(url) as ws:
+                seen: list[int] = []
+                for burst in range(10):
+                    source.rows += [{"seq": len(source.rows) + 1 + k} for k in range(20)]
+                    await asyncio.sleep(0.05 * (burst % 3))
+                while len(seen) < 200:
+                    msg = json.loads((await asyncio.wait_for(ws.receive(), 10)).data)
+                    if msg["type"] == "events":
+                        seen += [r["seq"] for r in msg["rows"]]
+                assert seen == list(range(1, 201))
+        finally:
+            await server.close()
+
+    asyncio.run(main())

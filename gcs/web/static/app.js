@@ -21,6 +21,7 @@
   const trails = new Map(); // sysid → [[x, y], ...] (live: built from frames)
   const tracks = new Map(); // tag → [[x, y], ...]
   const events = new Map(); // seq → row
+  ff.events = events;
   const $ = (id) => document.getElementById(id);
   const canvas = $("map");
   const ctx = canvas.getContext("2d");
@@ -39,6 +40,7 @@
       if (doc.type === "static") onStatic(doc);
       else if (doc.type === "map" && !replaying()) onMap(doc);
       else if (doc.type === "frame" && !replaying()) onFrame(doc);
+      else if (doc.type === "events" && !replaying()) onEvents(doc.rows);
     };
   }
   function setConn(ok) {
@@ -96,11 +98,18 @@
       if (tr.length > TRACK_POINTS) tr.shift();
       tracks.set(t.tag, tr);
     }
-    if (replaying()) events.clear();
-    for (const e of doc.events) events.set(e.seq, e);
-    while (events.size > EVENTS_KEPT) events.delete(events.keys().next().value);
+    if (doc.events) { // a replay frame carries the log up to its time
+      events.clear();
+      onEvents(doc.events, false);
+    }
     updatePanels(doc);
     draw();
+  }
+
+  function onEvents(rows, render = true) {
+    for (const e of rows) events.set(e.seq, e);
+    while (events.size > EVENTS_KEPT) events.delete(events.keys().next().value);
+    if (render) renderEvents();
   }
 
   // ----- replay -----------------------------------------------------------------------------
