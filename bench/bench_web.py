@@ -3,11 +3,12 @@
 Part 1, a real run (78 vehicles, the paper floor, as ``bench_gcs``): sim_vehicle and
 ``gcs run --web`` in real time; once the deployment loop has run ``SETTLE_S``, the GCS's I/O
 process (where the web server lives; the engine's belief snapshots are taken with or without
-it) is measured over three windows of ``WINDOW_S``: no browser, 2 headless Chromium pages, no
-browser again. The cost of serving is the middle window less the mean of the two around it
-(the fleet's own load drifts as it deploys). Late law ticks are counted per window from
-``trajectory.npz``. A page's JavaScript runs in Chromium's processes, on the same 2 cores: it
-is reported apart, as the cores it took.
+it) is measured over five windows of ``WINDOW_S``: nobody watching, 2 WebSocket readers that
+render nothing (the serving alone), nobody, 2 headless Chromium pages, nobody. The cost of
+serving is a window less the mean of the two around it (the fleet's own load drifts as it
+deploys); the broadcaster also counts its own CPU (``web_stats`` events). Late law ticks are
+counted per window from ``trajectory.npz``. A page's JavaScript runs in Chromium's processes,
+on the same 2 cores (niced, as a tablet's would not be here at all): reported apart.
 
 Part 2, the frame alone: :class:`gcs.web.live.LiveSource` over a stand-in supervisor of 78
 and 250 vehicles (with a full event log and a tag), its frame built and serialised as the
@@ -17,6 +18,7 @@ browsers is more than this 2-core machine holds beside its other work; part 2 st
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -35,6 +37,46 @@ COUNT = 78
 SETTLE_S = 8.0
 WINDOW_S = 20.0
 RATE_HZ = 5.0
+BROWSER_NICENESS = 15
+READERS = """
+import asyncio, sys, aiohttp
+async def main(port, seconds):
+    async with aiohttp.ClientSession() as http:
+        url = f"http://127.0.0.1:{port}/ws"
+        a, b = await http.ws_connect(url), await http.ws_connect(url)
+        print("connected", flush=True)
+        loop = asyncio.get_running_loop()
+        end, frames = loop.time() + seconds, 0
+        async def read(ws):
+            nonlocal frames
+            while loop.time() < end:
+                try:
+                    msg = await asyncio.wait_for(ws.receive(), max(end - loop.time(), 0.01))
+                except TimeoutError:
+                    break
+                frames += '"type": "frame"' in msg.data[:20]
+        await asyncio.gather(read(a), read(b))
+        print(frames, flush=True)
+asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
+"""
+
+
+def _browser_pids(*not_these: int) -> set[int]:
+    """This process's descendants (Playwright's driver and Chromium) outside ``not_these``."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = Path(f"/proc/{entry.name}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(fields[1])
+    found: set[int] = set()
+    frontier = {p for p, parent in parents.items() if parent == os.getpid()} - set(not_these)
+    while frontier:
+        found |= frontier
+        frontier = {p for p, parent in parents.items() if parent in frontier}
+    return found
 
 
 def _browser_cpu_s(*not_these: int) -> float:
@@ -124,6 +166,19 @@ def real_run(screenshot: Path | None = None) -> dict[str, object]:
             mark()
             time.sleep(WINDOW_S)
             mark()
+            # 2 WebSocket readers that render nothing (nice 19): the GCS's serving alone.
+            readers = subprocess.Popen(
+                [sys.executable, "-c", READERS, str(port), str(WINDOW_S)],
+                stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(19),
+            )  # fmt: skip
+            assert readers.stdout.readline().strip() == "connected"
+            mark()
+            reader_frames = int(readers.stdout.readline())
+            mark()
+            readers.wait(30)
+            mark()
+            time.sleep(WINDOW_S)  # none again
+            mark()
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
                 size = {"width": 1600, "height": 1000}
@@ -132,6 +187,11 @@ def real_run(screenshot: Path | None = None) -> dict[str, object]:
                     page.goto(f"http://127.0.0.1:{port}/")
                 for page in pages:
                     page.wait_for_function("window.ff && ff.frames > 0", timeout=30_000)
+                # The browser stands in for a laptop or tablet on the command post's network:
+                # here it shares the GCS's 2 cores, so it yields them (nice 15).
+                for pid in _browser_pids(gcs.pid, sim.pid):
+                    with contextlib.suppress(OSError):
+                        os.setpriority(os.PRIO_PROCESS, pid, BROWSER_NICENESS)
                 frames0 = [page.evaluate("ff.frames") for page in pages]
                 chrome0 = _browser_cpu_s(gcs.pid, sim.pid)
                 mark()
@@ -157,27 +217,34 @@ def real_run(screenshot: Path | None = None) -> dict[str, object]:
             except subprocess.TimeoutExpired:
                 sim.kill()
             sim_log.close()
-        # windows: [0,1] none, [2,3] browsers, [4,5] none
-        cores = [(io[k + 1] - io[k]) / (marks[k + 1] - marks[k]) for k in (0, 2, 4)]
-        late = _late_share(run_dir, [(marks[k], marks[k + 1]) for k in (0, 2, 4)])
-        wall = marks[3] - marks[2]
+        # windows: none, 2 readers, none, 2 browsers, none
+        names = ["none_1", "readers", "none_2", "browsers", "none_3"]
+        spans = [(marks[2 * k], marks[2 * k + 1]) for k in range(5)]
+        cores = [(io[2 * k + 1] - io[2 * k]) / (b - a) for k, (a, b) in enumerate(spans)]
+        late = _late_share(run_dir, spans)
+        wall = spans[3][1] - spans[3][0]
         stats = [e for e in _events(run_dir / "events.jsonl") if e["event"] == "web_stats"]
-        inside = [e for e in stats if marks[2] <= e["time"] <= marks[3]]
-        direct = None
-        if len(inside) >= 2:
-            a, b = inside[0], inside[-1]
-            direct = round(100 * (b["cpu_s"] - a["cpu_s"]) / (b["time"] - a["time"]), 3)
+
+        def direct(a: float, b: float) -> float | None:
+            inside = [e for e in stats if a <= e["time"] <= b]
+            if len(inside) < 2:
+                return None
+            first, last = inside[0], inside[-1]
+            return round(100 * (last["cpu_s"] - first["cpu_s"]) / (last["time"] - first["time"]), 3)
+
+        def cost(k: int) -> float:  # the window less the mean of the two around it
+            return round(100 * (cores[k] - (cores[k - 1] + cores[k + 1]) / 2), 2)
+
         return {
-            f"n{COUNT}_broadcaster_cpu_percent_of_a_core_2_browsers": direct,
-            f"n{COUNT}_gcs_io_cores_no_browser_before": round(cores[0], 4),
-            f"n{COUNT}_gcs_io_cores_2_browsers": round(cores[1], 4),
-            f"n{COUNT}_gcs_io_cores_no_browser_after": round(cores[2], 4),
-            f"n{COUNT}_web_cost_percent_of_a_core": round(
-                100 * (cores[1] - (cores[0] + cores[2]) / 2), 2
-            ),
-            f"n{COUNT}_late_ticks_no_browser_before": late[0],
-            f"n{COUNT}_late_ticks_2_browsers": late[1],
-            f"n{COUNT}_late_ticks_no_browser_after": late[2],
+            f"n{COUNT}_broadcaster_cpu_percent_of_a_core_2_readers": direct(*spans[1]),
+            f"n{COUNT}_broadcaster_cpu_percent_of_a_core_2_browsers": direct(*spans[3]),
+            **{
+                f"n{COUNT}_gcs_io_cores_{n}": round(c, 4) for n, c in zip(names, cores, strict=True)
+            },
+            f"n{COUNT}_serving_2_readers_percent_of_a_core": cost(1),
+            f"n{COUNT}_serving_2_browsers_percent_of_a_core": cost(3),
+            **{f"n{COUNT}_late_ticks_{n}": x for n, x in zip(names, late, strict=True)},
+            f"n{COUNT}_frames_per_s_per_reader": round(reader_frames / 2 / WINDOW_S, 2),
             f"n{COUNT}_late_ticks_fraction_run": summary["late_ticks_fraction"],
             f"n{COUNT}_frames_per_s_per_page": round(
                 float(np.mean([b - a for a, b in zip(frames0, frames1, strict=True)])) / wall, 2
