@@ -37,6 +37,7 @@ MAX_CLIENTS = 16  # each costs a send per frame: bound the GCS's share
 MAX_INPUT_BYTES = 4096  # a read-only page sends nothing; anything larger closes the client
 LOGGED_INPUTS = 5  # per client: a hostile client must not flood the event log
 COOKIE = "ff_token"
+FINAL_FRAME_S = 1.0  # at most this long on the way out for viewers to get the final state
 STATS_PERIOD_S = 5.0  # wall s between web_stats events (the benchmark reads them)
 ASSETS = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css"}
 
@@ -148,6 +149,7 @@ class WebServer:
         self._runner: web.AppRunner | None = None
         self._broadcaster: asyncio.Task | None = None
         self._static_text = ""
+        self._map_seen: dict[_Client, int] = {}  # the map version each client has
         app = web.Application(middlewares=[self._guard], client_max_size=MAX_INPUT_BYTES)
         app.router.add_get("/", self._page)
         app.router.add_get("/ws", self._websocket)
@@ -178,43 +180,53 @@ class WebServer:
         return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
 
     async def close(self) -> None:
+        """Stop; the viewers first get the final state (within FINAL_FRAME_S)."""
         if self._broadcaster is not None:
             self._broadcaster.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._broadcaster
+        if self.clients:
+            self._publish()
+            deadline = time.monotonic() + FINAL_FRAME_S
+            while any(c.latest for c in self.clients) and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
         for client in list(self.clients):
             with contextlib.suppress(Exception):
                 await client.ws.close()
         if self._runner is not None:
             await self._runner.cleanup()
 
+    def _publish(self) -> None:
+        """One frame, serialised once, offered to every client (and the map if it changed)."""
+        cpu0 = time.thread_time()  # the loop's thread: this never yields
+        map_seen = self._map_seen
+        try:
+            frame = json.dumps({"type": "frame", **self.source.frame()})
+            version = self.source.map_version()
+            map_text = None
+            for client in list(self.clients):
+                if map_seen.get(client) != version:
+                    if map_text is None:
+                        doc = self.source.map_frame()
+                        map_text = "" if doc is None else json.dumps({"type": "map", **doc})
+                    if map_text:
+                        client.offer("map", map_text)
+                    map_seen[client] = version
+                client.offer("frame", frame)
+            self.frames += 1
+        except Exception:  # a view must never take the mission down: log, go on
+            log.exception("web frame failed")
+        for gone in set(map_seen) - self.clients:
+            del map_seen[gone]
+        self.cpu_s += time.thread_time() - cpu0
+
     async def _broadcast(self) -> None:
         period = 1.0 / self.rate_hz
-        map_seen: dict[_Client, int] = {}
         next_stats = time.monotonic() + STATS_PERIOD_S
         while True:
             started = time.monotonic()
-            cpu0 = time.thread_time()  # the loop's thread: this block never yields
             if self.clients:
-                try:
-                    frame = json.dumps({"type": "frame", **self.source.frame()})
-                    version = self.source.map_version()
-                    map_text = None
-                    for client in list(self.clients):
-                        if map_seen.get(client) != version:
-                            if map_text is None:
-                                doc = self.source.map_frame()
-                                map_text = "" if doc is None else json.dumps({"type": "map", **doc})
-                            if map_text:
-                                client.offer("map", map_text)
-                            map_seen[client] = version
-                        client.offer("frame", frame)
-                    self.frames += 1
-                except Exception:  # a view must never take the mission down: log, go on
-                    log.exception("web frame failed")
-                for gone in set(map_seen) - self.clients:
-                    del map_seen[gone]
-            self.cpu_s += time.thread_time() - cpu0
+                self._publish()
             if started >= next_stats and self.clients:  # idle, it says nothing: no news
                 next_stats = started + STATS_PERIOD_S
                 self.on_event("web_stats", **self.stats())

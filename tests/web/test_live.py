@@ -105,6 +105,8 @@ def live_run(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> dict[str
             time.sleep(SAMPLE_S)
         if errors is None:
             errors = list(watch.errors)
+        # The page keeps the final frame the GCS sent on its way out.
+        samples.append(watch.state() | {"wall": time.monotonic()})
         code = gcs.wait(60)
         sim.stop()
     finally:
