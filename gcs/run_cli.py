@@ -112,7 +112,7 @@ async def _run(fleet, world, mission, run_dir: RunDir, args: argparse.Namespace,
     if view != "none":
         viewer = asyncio.create_task(LiveView(supervisor, tty=view == "live").run())
     server = None
-    if not getattr(args, "no_web", True):
+    if not getattr(args, "no_web", True):  # a Namespace built without the web flags: none
         from .web.live import serve
 
         server = await serve(supervisor, args)
