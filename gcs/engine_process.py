@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from . import layers
 from .deployment import DeploymentEngine, warm_up
 from .scenario import Mission
 
@@ -53,6 +54,7 @@ class TickInput:
     #: (M,) whether each scan's hits are localized (``gcs.scans``); None: all are.
     scan_localized: np.ndarray | None = None
     spares_home: bool = False  # the operator asked: explorers not needed go home now
+    want_map: bool = False  # answer with a belief snapshot (gcs.layers)
 
 
 @dataclass
@@ -67,6 +69,7 @@ class TickOutput:
     belief_cover: float
     step_s: float
     exploration_starved: bool = False
+    belief: layers.BeliefSnapshot | None = None
 
 
 class EngineWorker:
@@ -104,6 +107,7 @@ class EngineWorker:
             e.belief_cover_fraction(),
             time.perf_counter() - start,
             e.exploration_starved,
+            layers.snapshot(e, inp.t) if inp.want_map else None,
         )
 
 

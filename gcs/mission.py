@@ -65,7 +65,7 @@ from vehicle_bridge import (
     Vehicle,
 )
 
-from . import preflight, rundir
+from . import layers, preflight, rundir
 from .deployment import AIRBORNE, FLYING, Phase
 from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
 from .fleet import FleetFile, UwbEntry, VehicleEntry
@@ -263,6 +263,7 @@ class Supervisor:
         self._traj_t: list[float] = []
         self._traj_pos: list[np.ndarray] = []
         self._traj_phase: list[np.ndarray] = []
+        self.beliefs: list[layers.BeliefSnapshot] = []  # the map as learned, for a replay
         self.wall_start = time.monotonic()
         self.cover_reported = False
         self.idle_since: float | None = None
@@ -1038,7 +1039,8 @@ class Supervisor:
             self._pending_lost,
             self._pending_regained,
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
-            self._spares_home_requested,
+            spares_home=self._spares_home_requested,
+            want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
         self._spares_home_requested = False
@@ -1048,6 +1050,8 @@ class Supervisor:
         previous = self.output
         self.output = out
         self.output_wall = time.monotonic()
+        if out.belief is not None:
+            self.beliefs.append(out.belief)
         for event in out.events:
             sysid = self.uavs[event.uav].sysid if event.uav is not None else None
             self.log_event(
@@ -1278,6 +1282,7 @@ class Supervisor:
                 np.array(self.tick_times),
                 np.array(self.step_times),
             )
+        layers.write(self.run_dir.path / "belief.npz", self.beliefs)
         if self.uwb is not None:
             self.uwb.close()
         if self.net is not None:
