@@ -41,9 +41,11 @@ without a prior get a weak one (``WEAK_PRIOR_M``) so H stays invertible; their c
 then says they are not located.
 
 A station pulled into a wrong basin (the range cost is not convex: a biased link can hold a
-station metres off while its other links disagree) is found by its own robust single fix
-(``fix.locate_batch``: soft-L1, residual check, from its hinted-LOS pairs with the others at
-the current solution): where that fix has the lower local cost, the station moves there and
+station metres off while its other links disagree) is found by its own consensus fix (``_relocate``:
+the trilateration of the triple of its hinted-LOS pairs, the others at the current solution,
+that most pairs agree with, refitted on those; an M-estimator alone breaks down where, as
+happens, nearly half of a station's hinted-LOS links are NLOS): where that fix has the lower
+local cost, the station moves there and
 the fit is repeated (``relocate``).
 
 Misclassified links: the hint only pre-selects. A hinted-LOS pair that is really NLOS carries
@@ -98,6 +100,7 @@ Everything here is a pure function of numpy arrays: no I/O, no clock, no randomn
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,7 +109,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import splu
 from scipy.stats import chi2
 
-from gcs.positioning.fix import locate_batch
+from gcs.positioning.fix import _initial_guess, locate_batch
 
 CAUCHY_C = 2.3849  # 95 % asymptotic efficiency on Gaussian residuals
 SOFT_L1_C = 1.0
@@ -117,8 +120,9 @@ WEAK_PRIOR_M = 1e3  # σ of the prior of a station without one
 MAX_REJECTION_ROUNDS = 30
 DENSE_MAX = 2000  # unknowns up to which the normal matrix is dense
 COST_RTOL = 1e-8  # converged when an iteration lowers the cost by less than this share
-STAGE_ITERATIONS = 15
-RELOCATE_PASSES = 3  # iterations of each graduated stage before the last
+STAGE_ITERATIONS = 15  # iterations of each graduated stage before the last
+RELOCATE_PASSES = 3
+RELOCATE_NEAREST = 10  # shortest ranges whose triples are hypotheses (120 triples)
 LOSSES = ("cauchy", "soft_l1", "linear")
 
 
@@ -436,11 +440,14 @@ class _Problem:
 
 
 def _relocate(
-    problem: _Problem, x: np.ndarray, candidate: np.ndarray, c: float
+    problem: _Problem, x: np.ndarray, candidate: np.ndarray, c: float, gate: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Each free station's robust single fix (``fix.locate_batch``: soft-L1, residual check)
-    from its ``candidate`` pairs, the other ends held at ``x``; a station moves there when its
-    local cost c²ρ(z²/c²) + prior term is lower at the fix. Returns (x, moved (K,) bool)."""
+    """Each free station's consensus single fix from its ``candidate`` pairs, the other ends
+    held at ``x``: every triple among its ``RELOCATE_NEAREST`` shortest ranges is trilaterated
+    (and its current position kept as a hypothesis), the hypothesis with the most pairs within
+    2·gate·σ_ij wins (ties: the smaller sum of z²), and its inliers are refitted by least
+    squares (``fix.locate_batch``). The station moves there when its local cost
+    Σ c²ρ(z²/c²) + prior term is lower at the fix. Returns (x, moved (K,) bool)."""
     i, j = problem.i[candidate], problem.j[candidate]
     d, sig = problem.d[candidate], problem.sigma[candidate]
     station = np.concatenate([i, j])
@@ -461,7 +468,29 @@ def _relocate(
     anchors[station, slot] = x[other]
     ranges[station, slot] = dd
     sigmas[station, slot] = ss
-    found = locate_batch(anchors, ranges, np.isfinite(ranges), float(np.median(sig)))
+    valid = np.isfinite(ranges)
+    # Hypotheses: trilateration of every triple among the RELOCATE_NEAREST shortest ranges.
+    near = np.argsort(np.where(valid, ranges, np.inf), axis=1, kind="stable")
+    near = near[:, : min(RELOCATE_NEAREST, width)]
+    triples = np.array(list(itertools.combinations(range(near.shape[1]), 3)), dtype=np.intp)
+    members = near[:, triples]  # (K, T, 3)
+    rows = np.arange(k_total)[:, None, None]
+    tri_a, tri_d = anchors[rows, members], ranges[rows, members]
+    tri_ok = np.isfinite(tri_d).all(axis=-1)
+    n_t = triples.shape[0]
+    all3 = np.ones((k_total * n_t, 3), dtype=bool)
+    guess = _initial_guess(tri_a.reshape(-1, 3, 2), np.nan_to_num(tri_d).reshape(-1, 3), all3)
+    guess = guess.reshape(k_total, n_t, 2)
+    hyp = np.concatenate([guess, x[:, None, :]], axis=1)  # the current position competes too
+    dist = np.linalg.norm(hyp[:, :, None, :] - anchors[:, None], axis=-1)
+    resid = np.abs(dist - np.nan_to_num(ranges)[:, None])
+    inlier = valid[:, None] & (resid <= 2.0 * gate * sigmas[:, None])
+    votes = inlier.sum(axis=-1) - np.where(inlier, (resid / sigmas[:, None]) ** 2, 0.0).sum(-1) / (
+        4.0 * gate**2 * np.maximum(width, 1) + 1.0
+    )
+    votes[:, :n_t] = np.where(tri_ok, votes[:, :n_t], -np.inf)
+    best = np.argmax(votes, axis=1)
+    found = locate_batch(anchors, ranges, inlier[np.arange(k_total), best], 1.0, robust=False)
     trial = np.where(np.isfinite(found.position), found.position, x)
 
     def local(p: np.ndarray) -> np.ndarray:
@@ -593,7 +622,7 @@ def solve_network(
                 break
     if relocate and loss != "linear":  # stations stuck in a wrong basin: robust single fixes
         for _ in range(RELOCATE_PASSES):
-            x, moved = _relocate(problem, x, hinted, c)
+            x, moved = _relocate(problem, x, hinted, c, gate or DEFAULT_GATE)
             if not moved.any():
                 break
             relocated += int(moved.sum())
