@@ -29,6 +29,11 @@ set A (hinted-LOS pairs not rejected):
     ρ(s) = 2(√(1 + s) − 1)         (soft-L1)
     ρ(s) = s                       (linear: plain least squares)
 
+One-sided (default): NLOS only lengthens a range, so a pair measured *shorter* than the fit
+(z_ij > 0) is no outlier the loss should forgive; it keeps ρ(s) = s. Where a station's hinted
+links are nearly half NLOS, a wrong position that fits the biased links must then pay for
+every good link it makes too short.
+
 minimised by IRLS Levenberg–Marquardt: with weights w_ij = ρ'(z_ij²/c²) and unit vectors
 u_ij = (x_i − x_j)/‖x_i − x_j‖, the sparse normal matrix and gradient are
 
@@ -41,11 +46,12 @@ without a prior get a weak one (``WEAK_PRIOR_M``) so H stays invertible; their c
 then says they are not located.
 
 A station pulled into a wrong basin (the range cost is not convex: a biased link can hold a
-station metres off while its other links disagree) is found by its own consensus fix (``_relocate``:
-the trilateration of the triple of its hinted-LOS pairs, the others at the current solution,
-that most pairs agree with, refitted on those; an M-estimator alone breaks down where, as
-happens, nearly half of a station's hinted-LOS links are NLOS): where that fix has the lower
-local cost, the station moves there and
+station metres off while its other links disagree) is found by its own consensus fix
+(``_relocate``: the trilateration of the triple of its hinted-LOS pairs, the others at the
+current solution, that most pairs agree with, less those it makes too short, refitted on
+those; an M-estimator alone breaks down where, as happens, nearly half of a station's
+hinted-LOS links are NLOS): where that fix has the lower local cost, the station moves there
+and
 the fit is repeated (``relocate``).
 
 Misclassified links: the hint only pre-selects. A hinted-LOS pair that is really NLOS carries
@@ -54,14 +60,16 @@ weight (its scale graduated: it starts at the residuals' own robust spread, 1.48
 and halves down to c, so a start metres off is not a local minimum of a narrow loss), and then
 **consensus rejection** removes it: the active set becomes the hinted-LOS pairs with
 |z_ij| ≤ ``gate`` at the current fit, and the fit is repeated until the set no longer
-changes. Then one readmission pass: a rejected hinted-LOS pair comes back when its innovation
-agrees with the fit,
+changes; one-sided, only z_ij < −gate (measured longer than the fit) rejects an active pair,
+since a range too short says the fit, not the link, is wrong. Then one readmission pass: a
+rejected hinted-LOS pair comes back when its innovation agrees with the fit,
 
     |r_ij| ≤ gate · √(σ_ij² + a_ijᵀ H⁻¹ a_ij)
 
 (it was rejected while others pulled its station off, or it constrains a direction the fit
-leaves loose), and a hinted-NLOS pair (``readmit_nlos``) when |z_ij| ≤ gate at its own σ
-(a LOS link the hint called NLOS; an NLOS one whose bias is that small costs nothing). The
+leaves loose), and a hinted-NLOS pair (``readmit_nlos``) when −1 ≤ z_ij ≤ gate at its own σ:
+a LOS link the hint called NLOS comes back (84 % of the time), while an NLOS bias, always
+positive (z < 0), must be below one σ of the pair's mean, where it costs little. The
 surviving set is refitted with plain least squares (efficient: on LOS links its covariance
 approaches the Cramér–Rao bound), with the same consensus, so the covariance
 
@@ -123,6 +131,7 @@ COST_RTOL = 1e-8  # converged when an iteration lowers the cost by less than thi
 STAGE_ITERATIONS = 15  # iterations of each graduated stage before the last
 RELOCATE_PASSES = 3
 RELOCATE_NEAREST = 10  # shortest ranges whose triples are hypotheses (120 triples)
+NLOS_READMIT_Z = 1.0  # a hinted-NLOS pair comes back only with −1 ≤ z ≤ gate
 LOSSES = ("cauchy", "soft_l1", "linear")
 
 
@@ -315,15 +324,24 @@ def _gradient(
     return g.reshape(-1)
 
 
-def _rho_weight(z2: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """(c²·ρ(z²/c²), ρ'(z²/c²)) for the loss."""
+def _rho_weight(
+    z: np.ndarray, loss: str, c: float, one_sided: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(c²·ρ(z²/c²), ρ'(z²/c²)) for the loss; with ``one_sided`` z > 0 (a range shorter than
+    the fit, which no NLOS bias explains) is always quadratic."""
+    z2 = z**2
     s = z2 / c**2
     if loss == "cauchy":
-        return c**2 * np.log1p(s), 1.0 / (1.0 + s)
-    if loss == "soft_l1":
+        rho, w = c**2 * np.log1p(s), 1.0 / (1.0 + s)
+    elif loss == "soft_l1":
         root = np.sqrt(1.0 + s)
-        return c**2 * 2.0 * (root - 1.0), 1.0 / root
-    return z2, np.ones_like(z2)
+        rho, w = c**2 * 2.0 * (root - 1.0), 1.0 / root
+    else:
+        return z2, np.ones_like(z2)
+    if one_sided:
+        short = z > 0
+        rho, w = np.where(short, z2, rho), np.where(short, 1.0, w)
+    return rho, w
 
 
 def _joint_covariance(h: np.ndarray | sp.csc_matrix, index: np.ndarray) -> np.ndarray:
@@ -379,7 +397,8 @@ class NetworkSolution:
 class _Problem:
     """The fixed parts of one solve: pairs, priors, the map of free stations."""
 
-    def __init__(self, pairs, prior, prior_info, fixed) -> None:
+    def __init__(self, pairs, prior, prior_info, fixed, one_sided: bool = False) -> None:
+        self.one_sided = one_sided
         self.i, self.j = pairs.i, pairs.j
         self.d, self.sigma = pairs.range_m, pairs.sigma_m
         self.prior, self.prior_info, self.fixed = prior, prior_info, fixed
@@ -393,7 +412,7 @@ class _Problem:
 
     def cost(self, x: np.ndarray, active: np.ndarray, loss: str, c: float) -> float:
         z = self.z(x)[active]
-        rho, _ = _rho_weight(z**2, loss, c)
+        rho, _ = _rho_weight(z, loss, c, self.one_sided)
         off = (x - self.prior)[~self.fixed]
         quad = np.einsum("ka,kab,kb->", off, self.prior_info[~self.fixed], off)
         return 0.5 * (float(rho.sum()) + float(quad))
@@ -403,14 +422,21 @@ class _Problem:
         u, dist = _unit_vectors(x, i, j)
         sig = self.sigma[active]
         r = dist - self.d[active]
-        _, w = _rho_weight((r / sig) ** 2, loss, c)
+        _, w = _rho_weight(r / sig, loss, c, self.one_sided)
         info = w / sig**2
         h = _assemble(self.index, self.n_free, i, j, u, info, self.prior_info)
         g = _gradient(self.index, self.n_free, i, j, u, info * r, self.prior_info, x - self.prior)
         return h, g
 
     def fit(
-        self, x: np.ndarray, active: np.ndarray, loss: str, c: float, max_iter: int, tol_m: float
+        self,
+        x: np.ndarray,
+        active: np.ndarray,
+        loss: str,
+        c: float,
+        max_iter: int,
+        tol_m: float,
+        cost_rtol: float = COST_RTOL,
     ) -> tuple[np.ndarray, int, bool]:
         """IRLS Levenberg–Marquardt from ``x``; returns (x, iterations, converged)."""
         if self.n_free == 0:
@@ -431,7 +457,7 @@ class _Problem:
                 lam *= 10.0
                 if lam > 1e10:
                     return x, it, True  # no decrease possible: at the minimum to rounding
-            done = np.abs(step).max() < tol_m or cost - new <= COST_RTOL * cost
+            done = np.abs(step).max() < tol_m or cost - new <= cost_rtol * cost
             x, cost = trial, new
             lam = max(lam * 0.1, 1e-12)
             if done:
@@ -485,9 +511,10 @@ def _relocate(
     dist = np.linalg.norm(hyp[:, :, None, :] - anchors[:, None], axis=-1)
     resid = np.abs(dist - np.nan_to_num(ranges)[:, None])
     inlier = valid[:, None] & (resid <= 2.0 * gate * sigmas[:, None])
-    votes = inlier.sum(axis=-1) - np.where(inlier, (resid / sigmas[:, None]) ** 2, 0.0).sum(-1) / (
-        4.0 * gate**2 * np.maximum(width, 1) + 1.0
-    )
+    signed = dist - np.nan_to_num(ranges)[:, None]
+    short = valid[:, None] & (signed > 2.0 * gate * sigmas[:, None]) & problem.one_sided
+    spread = np.where(inlier, (resid / sigmas[:, None]) ** 2, 0.0).sum(-1)
+    votes = inlier.sum(axis=-1) - short.sum(axis=-1) - spread / (4.0 * gate**2 * width + 1.0)
     votes[:, :n_t] = np.where(tri_ok, votes[:, :n_t], -np.inf)
     best = np.argmax(votes, axis=1)
     found = locate_batch(anchors, ranges, inlier[np.arange(k_total), best], 1.0, robust=False)
@@ -495,8 +522,8 @@ def _relocate(
 
     def local(p: np.ndarray) -> np.ndarray:
         dist = np.linalg.norm(p[:, None, :] - anchors, axis=-1)
-        z2 = np.where(np.isfinite(ranges), ((dist - np.nan_to_num(ranges)) / sigmas) ** 2, 0.0)
-        rho, _ = _rho_weight(z2, "cauchy", c)
+        z = np.where(np.isfinite(ranges), (dist - np.nan_to_num(ranges)) / sigmas, 0.0)
+        rho, _ = _rho_weight(z, "cauchy", c, problem.one_sided)
         off = p - problem.prior
         return 0.5 * (rho.sum(axis=1) + np.einsum("ka,kab,kb->k", off, problem.prior_info, off))
 
@@ -550,9 +577,11 @@ def solve_network(
     use_hint: bool = True,
     readmit_nlos: bool = True,
     relocate: bool = True,
+    one_sided: bool = True,
     refit: bool = True,
     max_iterations: int = 100,
     tol_m: float = 1e-4,
+    cost_rtol: float = COST_RTOL,
 ) -> NetworkSolution:
     """Robust network solve for K stations from per-pair ranges; see the module docstring.
 
@@ -562,8 +591,11 @@ def solve_network(
     ``loss`` cauchy | soft_l1 | linear, ``scale`` its c (default 2.3849 for Cauchy, 1 for
     soft-L1). ``gate`` (None: no consensus rejection) on |z|; ``use_hint`` starts from the
     hinted-LOS pairs only; ``readmit_nlos`` then lets hinted-NLOS pairs that agree with the
-    consensus in; ``relocate`` moves stations caught in a wrong basin to their robust single
-    fix; ``refit`` refits the survivors with plain least squares.
+    consensus in; a fit stops when no station moves ``tol_m`` or the cost falls by less
+    than ``cost_rtol`` of itself in an iteration; ``relocate`` moves stations caught in a
+    wrong basin to their consensus fix; ``one_sided`` keeps ranges shorter than the fit
+    quadratic (NLOS only lengthens); ``refit`` refits the survivors with plain least
+    squares.
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
@@ -592,7 +624,7 @@ def solve_network(
     ) -> np.ndarray:
         nonlocal iterations, converged
         most = max_iterations if final else STAGE_ITERATIONS
-        x, it, ok = problem.fit(x, active, how, scale, most, tol_m)
+        x, it, ok = problem.fit(x, active, how, scale, most, tol_m, cost_rtol)
         iterations += it
         converged &= ok or not final
         return x
@@ -602,7 +634,10 @@ def solve_network(
     ) -> tuple[np.ndarray, np.ndarray]:
         nonlocal rounds
         while gate is not None and rounds < MAX_REJECTION_ROUNDS:
-            agree = candidate & (np.abs(problem.z(x)) <= gate)
+            z = problem.z(x)
+            # One-sided: a pair measured shorter than the fit says the fit is wrong; kept.
+            agree = candidate & ((z >= -gate) if one_sided else (np.abs(z) <= gate))
+            agree &= (z <= gate) | active
             if np.array_equal(agree, active):
                 break
             active = agree
@@ -630,7 +665,8 @@ def solve_network(
     x, active = consensus(x, active, hinted, loss)
     if gate is not None:  # readmission: innovation gate for hinted LOS, own σ for hinted NLOS
         back = _agrees(problem, x, active, loss if not refit else "linear", c, gate)
-        strict = np.abs(problem.z(x)) <= gate
+        z = problem.z(x)
+        strict = (z >= -NLOS_READMIT_Z) & (z <= gate)  # an NLOS bias makes z negative
         active = active | (back & hinted) | (strict & ~hinted & readmit_nlos)
     if refit and loss != "linear":
         x = fit(x, active, "linear", c)
