@@ -494,20 +494,32 @@ def _relocate(
     anchors[station, slot] = x[other]
     ranges[station, slot] = dd
     sigmas[station, slot] = ss
+    # Only stations touching a candidate pair that disagrees with the fit are suspects.
+    z = problem.z(x)
+    off_pairs = candidate & (np.abs(z) > gate)
+    suspect = np.zeros(k_total, dtype=bool)
+    suspect[problem.i[off_pairs]] = suspect[problem.j[off_pairs]] = True
+    suspect &= ~problem.fixed & (degree >= 3)
+    rows_s = np.flatnonzero(suspect)
+    if not rows_s.size:
+        return x, moved
+    anchors, ranges, sigmas = anchors[rows_s], ranges[rows_s], sigmas[rows_s]
+    here, prior, prior_info = x[rows_s], problem.prior[rows_s], problem.prior_info[rows_s]
+    n_s = len(rows_s)
     valid = np.isfinite(ranges)
     # Hypotheses: trilateration of every triple among the RELOCATE_NEAREST shortest ranges.
     near = np.argsort(np.where(valid, ranges, np.inf), axis=1, kind="stable")
     near = near[:, : min(RELOCATE_NEAREST, width)]
     triples = np.array(list(itertools.combinations(range(near.shape[1]), 3)), dtype=np.intp)
     members = near[:, triples]  # (K, T, 3)
-    rows = np.arange(k_total)[:, None, None]
+    rows = np.arange(n_s)[:, None, None]
     tri_a, tri_d = anchors[rows, members], ranges[rows, members]
     tri_ok = np.isfinite(tri_d).all(axis=-1)
     n_t = triples.shape[0]
-    all3 = np.ones((k_total * n_t, 3), dtype=bool)
+    all3 = np.ones((n_s * n_t, 3), dtype=bool)
     guess = _initial_guess(tri_a.reshape(-1, 3, 2), np.nan_to_num(tri_d).reshape(-1, 3), all3)
-    guess = guess.reshape(k_total, n_t, 2)
-    hyp = np.concatenate([guess, x[:, None, :]], axis=1)  # the current position competes too
+    guess = guess.reshape(n_s, n_t, 2)
+    hyp = np.concatenate([guess, here[:, None, :]], axis=1)  # the current position competes too
     dist = np.linalg.norm(hyp[:, :, None, :] - anchors[:, None], axis=-1)
     resid = np.abs(dist - np.nan_to_num(ranges)[:, None])
     inlier = valid[:, None] & (resid <= 2.0 * gate * sigmas[:, None])
@@ -517,19 +529,20 @@ def _relocate(
     votes = inlier.sum(axis=-1) - short.sum(axis=-1) - spread / (4.0 * gate**2 * width + 1.0)
     votes[:, :n_t] = np.where(tri_ok, votes[:, :n_t], -np.inf)
     best = np.argmax(votes, axis=1)
-    found = locate_batch(anchors, ranges, inlier[np.arange(k_total), best], 1.0, robust=False)
-    trial = np.where(np.isfinite(found.position), found.position, x)
+    found = locate_batch(anchors, ranges, inlier[np.arange(n_s), best], 1.0, robust=False)
+    trial = np.where(np.isfinite(found.position), found.position, here)
 
     def local(p: np.ndarray) -> np.ndarray:
         dist = np.linalg.norm(p[:, None, :] - anchors, axis=-1)
         z = np.where(np.isfinite(ranges), (dist - np.nan_to_num(ranges)) / sigmas, 0.0)
         rho, _ = _rho_weight(z, "cauchy", c, problem.one_sided)
-        off = p - problem.prior
-        return 0.5 * (rho.sum(axis=1) + np.einsum("ka,kab,kb->k", off, problem.prior_info, off))
+        off = p - prior
+        return 0.5 * (rho.sum(axis=1) + np.einsum("ka,kab,kb->k", off, prior_info, off))
 
-    moved = ~problem.fixed & (degree >= 3) & (local(trial) < local(x) - 1.0)
+    better = local(trial) < local(here) - 1.0
+    moved[rows_s[better]] = True
     out = x.copy()
-    out[moved] = trial[moved]
+    out[rows_s[better]] = trial[better]
     return out, moved
 
 
