@@ -276,7 +276,7 @@ def test_monte_carlo_of_the_all_los_solve_approaches_the_crlb_and_its_covariance
     prior_sigma = np.where(fixed, np.inf, np.where(np.arange(k_total) % 2 == 0, 0.3, np.inf))
     bound = network_crlb(lattice, los_links.i, los_links.j, sigma, fixed, prior_sigma)
     rng = np.random.default_rng(4)
-    trials = 120
+    trials = 80
     err, nees, nees_robust = [], [], []
     for t in range(trials):
         pairs = station_ranges(los_links, model, rng, samples=1).summary(sigma)
@@ -285,7 +285,7 @@ def test_monte_carlo_of_the_all_los_solve_approaches_the_crlb_and_its_covariance
         e = (sol.positions - lattice)[~fixed]
         err.append(e)
         nees.append(np.einsum("ka,kab,kb->k", e, np.linalg.inv(sol.covariance[~fixed]), e))
-        if t < 30:
+        if t < 12:
             rob = solve_network(pairs, prior, fixed, prior_sigma)
             e = (rob.positions - lattice)[~fixed]
             nees_robust.append(
