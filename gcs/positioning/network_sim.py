@@ -166,7 +166,10 @@ def station_rmse_comparison(
     * ``chain_rmse_m``: ``chain.self_localise`` (one draw per link to earlier stations).
     * ``network_same_draws_rmse_m``: the network solve on exactly the chain's draws (the
       generator's state is replayed), same hints, no drift priors in the cost, started
-      from the chain's fixes (a lost station from its reported landing position).
+      from the chain's fixes (a lost station from its reported landing position); and
+      ``network_same_draws_from_landing_rmse_m`` started from the reported landing positions
+      (drift priors used as the start only); ``network_same_draws_crlb_m`` the bound of one
+      draw per LOS pair without priors.
     * ``network_rmse_m``: the network solve on ``samples`` ranges per pair (static links,
       ``misclassified`` hints flipped) with the drift priors; beside it its CRLB
       (``network_crlb_m``, from the LOS pairs) and mean NEES (2 when consistent).
@@ -195,19 +198,22 @@ def station_rmse_comparison(
     sig_prior = drift_sigma(world, truth, drift_fraction)
     sig_prior[fixed] = np.inf
     same = np.full((trials, k_total, 2), np.nan)
+    same_landed = np.full((trials, k_total, 2), np.nan)
     for t in range(trials):
         pairs = summarise_ranges(di, dj, dd[t], dh[t], sigma_m)
         landed = drifted_priors(truth, np.where(fixed, 0.0, sig_prior), rng)
-        # No drift prior in the cost (the chain has none); the chain's fixes as the start.
+        # No drift prior in the cost (the chain has none); the chain's fixes as the start,
+        # or the reported landing positions.
         sol = solve_network(pairs, landed, fixed, np.inf, initial=chain.estimates[t])
         same[t] = sol.positions
+        same_landed[t] = solve_network(pairs, landed, fixed, np.inf).positions
     same_err = np.linalg.norm(same - truth, axis=-1)[:, SURVEYED:]
+    landed_err = np.linalg.norm(same_landed - truth, axis=-1)[:, SURVEYED:]
 
     links = station_links(world, truth, md.max_range_m)
-    bound = network_crlb(
-        truth, links.i[~links.nlos], links.j[~links.nlos], sigma_m / np.sqrt(samples), fixed,
-        sig_prior,
-    )  # fmt: skip
+    los_i, los_j = links.i[~links.nlos], links.j[~links.nlos]
+    bound = network_crlb(truth, los_i, los_j, sigma_m / np.sqrt(samples), fixed, sig_prior)
+    single = network_crlb(truth, los_i, los_j, sigma_m, fixed)  # one draw, no priors
     errs, nees, rejected, mis, iters = [], [], [], [], []
     for _ in range(trials):
         rr = station_ranges(links, md, rng, samples, misclassified)
@@ -225,6 +231,8 @@ def station_rmse_comparison(
         "chain_rmse_m": chain_rmse,
         "chain_lost_fraction": chain.lost_fraction,
         "network_same_draws_rmse_m": _rmse(same_err),
+        "network_same_draws_from_landing_rmse_m": _rmse(landed_err),
+        "network_same_draws_crlb_m": single.rmse_m(~fixed),
         "network_rmse_m": _rmse(np.array(errs)),
         "network_crlb_m": bound.rmse_m(~fixed),
         "network_nees": float(np.mean(nees)),
