@@ -29,11 +29,6 @@ set A (hinted-LOS pairs not rejected):
     ρ(s) = 2(√(1 + s) − 1)         (soft-L1)
     ρ(s) = s                       (linear: plain least squares)
 
-One-sided (default): NLOS only lengthens a range, so a pair measured *shorter* than the fit
-(z_ij > 0) is no outlier the loss should forgive; it keeps ρ(s) = s. Where a station's hinted
-links are nearly half NLOS, a wrong position that fits the biased links must then pay for
-every good link it makes too short.
-
 minimised by IRLS Levenberg–Marquardt: with weights w_ij = ρ'(z_ij²/c²) and unit vectors
 u_ij = (x_i − x_j)/‖x_i − x_j‖, the sparse normal matrix and gradient are
 
@@ -41,9 +36,16 @@ u_ij = (x_i − x_j)/‖x_i − x_j‖, the sparse normal matrix and gradient ar
     g = Σ_A (w_ij/σ_ij²) a_ij r_ij + P_k⁻¹ (x_k − x̄_k)
     (H + λ·diag H) δ = −g,   x ← x + δ if F decreases (λ ÷ 10), else λ × 10
 
-(2×2 blocks; a pair touching a fixed station contributes only to the other's block). Stations
-without a prior get a weak one (``WEAK_PRIOR_M``) so H stays invertible; their covariance
-then says they are not located.
+(2×2 blocks from COO triplets, 16 per pair; a pair touching a fixed station contributes only
+to the other's block). H is factorised by a dense Cholesky up to ``DENSE_MAX`` unknowns (at
+40 m ranges it is nearly dense anyway, and LAPACK beats a sparse LU there), by SuperLU above.
+Stations without a prior get a weak one (``WEAK_PRIOR_M``) so H stays invertible; their
+covariance then says they are not located.
+
+One-sided (default): NLOS only lengthens a range, so a pair measured *shorter* than the fit
+(z_ij > 0) is no outlier the loss should forgive; it keeps ρ(s) = s. Where a station's hinted
+links are nearly half NLOS, a wrong position that fits the biased links must then pay for
+every good link it makes too short.
 
 A station pulled into a wrong basin (the range cost is not convex: a biased link can hold a
 station metres off while its other links disagree) is found by its own consensus fix
@@ -51,8 +53,8 @@ station metres off while its other links disagree) is found by its own consensus
 current solution, that most pairs agree with, less those it makes too short, refitted on
 those; an M-estimator alone breaks down where, as happens, nearly half of a station's
 hinted-LOS links are NLOS): where that fix has the lower local cost, the station moves there
-and
-the fit is repeated (``relocate``).
+and the fit is repeated (``relocate``). Only stations touching a hinted-LOS pair with
+|z| > gate are tried.
 
 Misclassified links: the hint only pre-selects. A hinted-LOS pair that is really NLOS carries
 a positive bias of tens of centimetres to metres; the redescending Cauchy loss gives it little
