@@ -445,6 +445,46 @@ def braking_filter(
     return v
 
 
+def push_out_of_margin(
+    positions: np.ndarray,
+    desired: np.ndarray,
+    steered: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_valid: np.ndarray,
+    params: BrakingParams,
+    hold_s: float | np.ndarray = 0.0,
+) -> np.ndarray:
+    """Desired velocities (N, 2) of steered UAVs that are inside an obstacle's clearance, sent
+    out of it: for each detected point at d < r_obs, with u the unit vector away from it, any
+    part of v towards it is dropped and the way out added,
+
+        v ← v + u·max(−v·u, 0) + u·(r_obs − d)·p / (1 + p·h)
+
+    the braking curve's linear part continued inside the margin (the held curve of
+    :func:`held_braking_curve` at r = d − r_obs < 0, negated). The braking filter only caps
+    closing speeds, so alone it holds a vehicle that crept in where it is; a real autopilot
+    does creep in: PX4 SIH's velocity integrator, wound up by a long approach, kept a vehicle
+    moving 0.2 m/s towards a wall for three seconds of zero setpoints, and through it
+    (docs/vehicle_response.md). Apply before :func:`braking_filter`, which keeps the sum safe.
+    """
+    hold = np.broadcast_to(np.asarray(hold_s, dtype=float), (len(positions),))
+    toward = obstacle_points - positions[:, None, :]
+    d = np.hypot(toward[..., 0], toward[..., 1])
+    inside = obstacle_valid & steered[:, None] & (d < params.obstacle_clearance_m)
+    if not inside.any():
+        return desired
+    p = params.gain_per_s
+    speed = (params.obstacle_clearance_m - d) * p / (1.0 + p * hold[:, None])
+    away = -toward / np.maximum(d, 1e-9)[..., None]
+    v = desired.copy()
+    for k in range(obstacle_points.shape[1]):  # a few arcs: one point each
+        rows = np.flatnonzero(inside[:, k])
+        u = away[rows, k]
+        closing = np.maximum(-np.einsum("ij,ij->i", v[rows], u), 0.0)
+        v[rows] += u * (closing + speed[rows, k])[:, None]
+    return v
+
+
 def interaction_velocity(
     positions: np.ndarray,
     velocities: np.ndarray,

@@ -53,22 +53,29 @@ class SetpointSafety:
     def filter(
         self, uavs: np.ndarray, positions: np.ndarray, desired: np.ndarray, steered: np.ndarray
     ) -> np.ndarray:
-        """Safe horizontal velocities (M, 2) for UAVs ``uavs`` at ``positions`` (M, 2).
+        """Safe horizontal velocities (M, 2) for UAVs ``uavs`` at ``positions`` (M, 2): out of
+        any obstacle's clearance it crept into (``law.push_out_of_margin``), then braked.
 
         ``desired`` (M, 2) is the command of the ``steered`` UAVs and the measured velocity of
         the others (airborne, not steered: landing, lost); only steered UAVs are slowed, and
         only they keep clear of walls.
         """
         uavs = np.asarray(uavs, dtype=np.intp)
+        positions = np.ascontiguousarray(positions, dtype=float)
+        steered = np.asarray(steered, dtype=bool)
+        points, valid, hold = self.points[uavs], self.valid[uavs], self.hold_s[uavs]
+        desired = law.push_out_of_margin(
+            positions, np.asarray(desired, dtype=float), steered, points, valid, self.braking, hold
+        )
         return law.braking_filter(
-            np.ascontiguousarray(positions, dtype=float),
-            np.ascontiguousarray(desired, dtype=float),
-            np.asarray(steered, dtype=bool),
-            self.points[uavs],
-            self.valid[uavs],
+            positions,
+            np.ascontiguousarray(desired),
+            steered,
+            points,
+            valid,
             self.braking,
             self.v_max,
-            hold_s=self.hold_s[uavs],
+            hold_s=hold,
         )
 
     def warm_up(self) -> None:

@@ -586,3 +586,30 @@ def test_obstacle_points_are_the_array_form(n, seed, unknown):
     )
     assert np.array_equal(valid, dist < 8.0 - 1e-6)
     assert np.array_equal(pts[valid], expected[valid])
+
+
+def test_a_uav_that_crept_inside_the_clearance_is_pushed_back_out():
+    """Only capping closing speeds would hold it there; PX4 SIH crept on through a wall."""
+    from gcs.safety import SetpointSafety
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")
+    b = mission.law.braking
+    hold = 1.25
+    safety = SetpointSafety(mission, 2, hold)
+    sectors = mission.sensor.sectors
+    ranges = np.full((2, sectors), mission.sensor.max_range_m)
+    ranges[0, sectors // 4] = 0.2  # a wall 0.2 m east of UAV 0: inside the 0.45 m clearance
+    ranges[1, sectors // 4] = 1.0  # and 1 m east of UAV 1: outside
+    positions = np.array([[5.0, 5.0], [5.0, 15.0]])
+    safety.observe(np.arange(2), positions, ranges)
+    v = safety.filter(np.arange(2), positions, np.zeros((2, 2)), np.ones(2, bool))
+    out = (b.obstacle_clearance_m - 0.2) * b.gain_per_s / (1 + b.gain_per_s * hold)
+    assert v[0] == pytest.approx([-out, 0.0], abs=1e-6)  # west, away from it
+    assert v[1] == pytest.approx([0.0, 0.0])
+    # Told to go on east, it is still sent west; one told west keeps its command.
+    v = safety.filter(
+        np.arange(2), positions, np.array([[1.0, 0.0], [-1.0, 0.0]]), np.ones(2, bool)
+    )
+    assert v[0, 0] == pytest.approx(-out, abs=1e-6)
+    assert v[1, 0] == -1.0
