@@ -16,6 +16,7 @@ from sim_vehicle.world import ScenarioError
 # name → (module, one-line help)
 SUBCOMMANDS = {
     "simulate": ("gcs.simulate_cli", "run the deployment law headless on simulated point masses"),
+    "oracle": ("gcs.oracle_cli", "the fewest stations for 3-LOS cover of the ground truth (MILP)"),
     "positioning": ("gcs.positioning.cli", "reproduce the paper's positioning comparison"),
     "scenarios": ("gcs.scenarios_cli", "list bundled scenarios, or every scenario parameter"),
     "run": ("gcs.run_cli", "deploy a real or simulated fleet from a fleet file over MAVLink"),

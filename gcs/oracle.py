@@ -1,0 +1,429 @@
+"""The fewest base stations for 3-LOS cover of the ground truth, by integer programming.
+
+An offline bound for the online planner (:mod:`gcs.landing`): the planner picks sites greedily
+on a belief map that grows as the floor is explored; the oracle knows the floor and solves the
+set multi-cover exactly, on the *same candidate lattice*.
+
+Candidates j are the planner's lattice: cells of the engine's padded belief grid whose padded
+indices are multiples of ``lattice_step = round(candidate_spacing / resolution)``
+(:meth:`StationPlanner._lattice`), kept when, on ground truth, the centre is free, at least the
+engine's site clearance (UAV separation + obstacle clearance + landing tolerance) from every
+wall, and connected to the start box through cells a UAV may fly (clearance ≥ body radius +
+safety distance), as the engine's ``reachable & landable`` mask has it once the floor is known.
+
+Cells i are the free cells of the world grid, as :func:`gcs.metrics.los_counts` scores them:
+``V_ij = 1`` when ``|c_i − p_j| ≤ r`` and the segment crosses no wall (``World.line_of_sight``).
+With ``n_i = Σ_j V_ij`` and ``b_i = min(3, n_i)`` (a cell fewer than three candidates see is
+covered as far as it can be, and counted in ``uncoverable_cells``):
+
+    cover:        min Σ_j x_j   s.t.  Σ_j V_ij x_j ≥ b_i  ∀ i,   x_j ∈ {0, 1}
+
+Its LP relaxation (0 ≤ x_j ≤ 1) bounds the optimum from below; HiGHS (``scipy.optimize.milp``)
+reports its own dual bound and gap too.
+
+The localisable variant: the three start-box stations (the engine's ``first_three`` at the
+seed's start positions, landed where they stand) are fixed, and every further station must
+range, within r and in LOS, to ≥ 3 stations that landed before it. An order exists iff the
+3-bootstrap closure of the roots (repeatedly add any chosen station that sees ≥ 3 stations
+already added; the result does not depend on the order) holds every chosen station. That is
+not linear in x, so the oracle solves a relaxation and checks it:
+
+    localisable:  min Σ_j x_j   s.t.  Σ_j V_ij x_j ≥ b_i − R_i  ∀ i                (cover)
+                                      Σ_k A_jk x_k − 3 x_j ≥ −ρ_j  ∀ j               (support)
+                                      x_u ≤ Σ_{k ∉ S} x_k          ∀ u ∈ U(S), ∀ cut S
+
+``R_i``, ``ρ_j``: roots that see cell i or candidate j; ``A_jk``: candidates j and k see each
+other. (support) says a chosen station sees ≥ 3 chosen ones: necessary, not sufficient (two
+groups may support each other with no path from the roots). When the optimum S is not
+localisable (closure C ≠ S, unreached U = S ∖ C), the cut says a station of U needs a station
+outside S: every subset of S has its closure inside C, so it is valid for every localisable
+solution. After the cut rounds, the last relaxation optimum is a lower bound; if still not
+localisable a greedy repair adds candidates that see ≥ 3 of the closure and extend it most,
+until every station is reached: an upper bound. ``exact`` says the two met.
+
+The oracle ignores the planner's 3 m minimum spacing and the site-order rules of a live
+deployment: it is a bound, not a plan to fly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.spatial import cKDTree
+
+from sim_vehicle.world import World
+
+from .deployment import DeploymentEngine
+from .metrics import REQUIRED_VIEWS
+from .scenario import Mission, mission_of
+
+DEFAULT_TIME_LIMIT_S = 120.0  # per solve; the report says whether it was proven optimal
+CUT_ROUNDS = 3  # localisable variant: relaxation re-solves with new cuts, at most
+ROW_BATCH_MIN = 500  # row generation adds at least this many violated rows a round (if any)
+REPAIR_SHORTLIST = 40  # candidates whose closure gain is computed per repair step
+
+
+@dataclass
+class Problem:
+    """The set multi-cover on ground truth: candidates, cells and who sees whom."""
+
+    candidates: np.ndarray  # (M, 2) m
+    cells: np.ndarray  # (C, 2) free cell centres, m
+    sees: sparse.csr_matrix  # (C, M) V_ij
+    radius: float
+    roots: np.ndarray  # (3, 2) the start-box stations
+    root_sees_cell: np.ndarray  # (C,) R_i
+    mutual: sparse.csr_matrix  # (M, M) A_jk, zero diagonal
+    root_sees_candidate: np.ndarray  # (M,) ρ_j
+    lattice_step: int
+    build_time_s: float = 0.0
+
+    @property
+    def need(self) -> np.ndarray:
+        """b_i = min(3, n_i), the cover asked of cell i from candidates alone."""
+        return np.minimum(REQUIRED_VIEWS, np.asarray(self.sees.sum(axis=1)).ravel())
+
+    @property
+    def uncoverable_cells(self) -> int:
+        return int((np.asarray(self.sees.sum(axis=1)).ravel() < REQUIRED_VIEWS).sum())
+
+
+@dataclass
+class Solve:
+    """One HiGHS solve: the objective, its proof and how long it took."""
+
+    value: float | None  # objective of the best solution found (stations chosen)
+    bound: float | None  # HiGHS's dual bound
+    optimal: bool
+    time_s: float
+    status: str
+    chosen: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    x: np.ndarray | None = None  # the solver's values
+    rounds: int = 1  # of row generation
+    feasible: bool = True  # for every row, not only the generated ones
+
+    @property
+    def gap(self) -> float | None:
+        """(value − bound) / value, as HiGHS's mip_rel_gap."""
+        if self.value is None or self.bound is None or self.value == 0:
+            return None
+        return max(0.0, (self.value - self.bound) / self.value)
+
+
+def _pairs_in_sight(
+    world: World, points: np.ndarray, targets: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(target index, point index) of the pairs within ``radius`` in line of sight."""
+    tree = cKDTree(points)
+    rows, cols = [], []
+    for lo in range(0, len(targets), 256):  # bounded memory: ~700 cells per candidate
+        batch = targets[lo : lo + 256]
+        near = tree.query_ball_point(batch, radius)
+        t = np.repeat(np.arange(lo, lo + len(batch)), [len(n) for n in near])
+        p = np.fromiter((k for n in near for k in n), dtype=np.intp, count=len(t))
+        if len(t) == 0:
+            continue
+        clear = world.line_of_sight(targets[t], points[p])
+        rows.append(t[clear])
+        cols.append(p[clear])
+    if not rows:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def candidate_lattice(world: World, mission: Mission, engine: DeploymentEngine) -> np.ndarray:
+    """The planner's lattice sites (M, 2) that ground truth allows (see the module docstring)."""
+    belief, planner = engine.belief, engine.planner
+    step = planner.lattice_step
+    lattice = np.zeros(belief.shape, dtype=bool)
+    lattice[::step, ::step] = True  # as StationPlanner._lattice: padded indices
+    sites = belief.cell_centres(np.argwhere(lattice & belief.inside))
+    # The engine's own clearances: the landable and traversable masks of its refresh.
+    site_clearance = engine._site_clearance
+    clearance = world.clearance(sites)
+    sites = sites[clearance >= site_clearance]
+    grid = world.grid()
+    centres = grid.centers.reshape(-1, 2)
+    flyable = (world.clearance(centres) >= engine.clearance).reshape(grid.shape)
+    labels, _ = ndimage.label(flyable, structure=np.ones((3, 3), bool))
+    box = np.array(mission.start_box)
+    in_box = np.all((centres >= box[0]) & (centres <= box[1]), axis=1).reshape(grid.shape)
+    ids = np.unique(labels[in_box & flyable])
+    iy, ix = grid.cell_of(sites)
+    return sites[np.isin(labels[iy, ix], ids[ids > 0])]
+
+
+def build_problem(
+    world: World, seed: int = 1, uavs: int | None = None, radius: float | None = None
+) -> Problem:
+    """The cover problem of ``world``; ``seed`` and ``uavs`` place the start-box stations as
+    ``gcs simulate`` does; ``radius`` defaults to the evaluation's r_uwb (``los_range_m``)."""
+    started = time.perf_counter()
+    mission = mission_of(world)
+    n = uavs or world.spec.uavs
+    start = world.start_positions(n, np.random.default_rng(seed))
+    engine = DeploymentEngine(mission, start)
+    roots = start[engine.first_three]
+    r = world.spec.uwb.los_range_m if radius is None else radius
+    candidates = candidate_lattice(world, mission, engine)
+    grid = world.grid()
+    cells = grid.centers[world.free_mask(grid)]
+    m, c = len(candidates), len(cells)
+    j, i = _pairs_in_sight(world, cells, candidates, r)
+    sees = sparse.csr_matrix((np.ones(len(i), np.int8), (i, j)), shape=(c, m))
+    rj, ri = _pairs_in_sight(world, cells, roots, r)
+    root_sees_cell = np.bincount(ri, minlength=c)
+    a, b = _pairs_in_sight(world, candidates, candidates, r)
+    off = a != b
+    mutual = sparse.csr_matrix((np.ones(off.sum(), np.int8), (a[off], b[off])), shape=(m, m))
+    _, rc = _pairs_in_sight(world, candidates, roots, r)
+    root_sees_candidate = np.bincount(rc, minlength=m)
+    del rj
+    return Problem(
+        candidates, cells, sees, r, roots, root_sees_cell, mutual, root_sees_candidate,
+        engine.planner.lattice_step, time.perf_counter() - started,
+    )  # fmt: skip
+
+
+def _solve(
+    rows: sparse.csr_matrix, lb: np.ndarray, m: int, integral: bool, time_limit: float
+) -> Solve:
+    """min Σ x s.t. ``rows x ≥ lb``, 0 ≤ x ≤ 1 (binary if ``integral``), by HiGHS."""
+    constraints = [LinearConstraint(rows, lb, np.inf)] if rows.shape[0] else []
+    started = time.perf_counter()
+    res = milp(
+        np.ones(m),
+        constraints=constraints,
+        integrality=np.full(m, 1 if integral else 0),
+        bounds=Bounds(0, 1),
+        options={"time_limit": max(1.0, time_limit)},
+    )
+    elapsed = time.perf_counter() - started
+    if res.x is None:
+        return Solve(None, None, False, elapsed, res.message)
+    bound = getattr(res, "mip_dual_bound", None) if integral else float(res.fun)
+    if bound is None or not np.isfinite(bound):
+        bound = None
+    if not integral:
+        return Solve(float(res.fun), bound, res.status == 0, elapsed, res.message, x=res.x)
+    chosen = np.nonzero(res.x > 0.5)[0]
+    return Solve(float(len(chosen)), bound, res.status == 0, elapsed, res.message, chosen, res.x)
+
+
+def solve_lazy(
+    rows: sparse.csr_matrix,
+    lb: np.ndarray,
+    active: np.ndarray,
+    integral: bool,
+    time_limit: float,
+) -> tuple[Solve, np.ndarray]:
+    """min Σ x s.t. ``rows x ≥ lb``, solved on the ``active`` rows and grown by row generation.
+
+    Each round solves on the active rows, then adds every row the solution violates, until it
+    violates none: the solution is then feasible for all rows, and optimal for them when the
+    last round's solve was (fewer rows only lower the optimum, so every round's dual bound
+    bounds the full problem too). The floor's cells far outnumber the binding ones: the paper
+    floor's 6 M non-zeros at once take HiGHS minutes for the LP alone.
+    """
+    m = rows.shape[1]
+    active = active.copy()
+    deadline = time.perf_counter() + time_limit
+    spent, rounds = 0.0, 0
+    while True:
+        rounds += 1
+        solve = _solve(rows[active], lb[active], m, integral, deadline - time.perf_counter())
+        spent += solve.time_s
+        if solve.x is None:
+            solve.time_s, solve.rounds = spent, rounds
+            return solve, active
+        violated = (rows @ solve.x < lb - 1e-6) & ~active
+        if not violated.any() or time.perf_counter() >= deadline:
+            solve.time_s, solve.rounds = spent, rounds
+            solve.feasible = not violated.any()
+            solve.optimal = solve.optimal and solve.feasible
+            return solve, active
+        # A fractional solution violates thousands of rows at once, most of them implied by
+        # the worst: take the worst ones, as many as are active already at most.
+        worst = np.nonzero(violated)[0]
+        if len(worst) > max(ROW_BATCH_MIN, int(active.sum())):
+            slack = (rows[worst] @ solve.x) - lb[worst]
+            worst = worst[np.argsort(slack, kind="stable")[: max(ROW_BATCH_MIN, int(active.sum()))]]
+        active[worst] = True
+
+
+def initial_rows(problem: Problem) -> np.ndarray:
+    """Cover rows to start row generation with: a 2 m sub-grid of cells and the hardest ones."""
+    seen = np.asarray(problem.sees.sum(axis=1)).ravel()
+    cell = np.floor(problem.cells / 2.0).astype(np.int64)
+    first = np.unique(cell[:, 0] * 1_000_003 + cell[:, 1], return_index=True)[1]
+    active = np.zeros(len(problem.cells), dtype=bool)
+    active[first] = True
+    active[np.argsort(seen, kind="stable")[: max(1, len(seen) // 50)]] = True
+    return active
+
+
+def solve_cover(problem: Problem, time_limit: float = DEFAULT_TIME_LIMIT_S) -> tuple[Solve, Solve]:
+    """The cover MILP and its LP relaxation, each by row generation."""
+    rows, lb = problem.sees.astype(np.float64).tocsr(), problem.need.astype(float)
+    active = initial_rows(problem)
+    lp, _ = solve_lazy(rows, lb, active, False, time_limit)
+    cover, _ = solve_lazy(rows, lb, active, True, time_limit)
+    if cover.value is not None and not cover.feasible:  # out of time: make it a cover
+        cover.chosen = _fill(problem, cover.chosen, problem.need)
+        cover.value = float(len(cover.chosen))
+    return cover, lp
+
+
+def _fill(problem: Problem, chosen: np.ndarray, need: np.ndarray) -> np.ndarray:
+    """Greedily add candidates until every cell has its ``need``: most missing views first."""
+    chosen = np.asarray(chosen, dtype=np.intp)
+    short = need - cover_counts(problem, chosen)
+    while (short > 0).any():
+        gain = problem.sees.T @ (short > 0).astype(np.int32)
+        gain[chosen] = 0
+        if gain.max() <= 0:
+            break
+        chosen = np.r_[chosen, int(np.argmax(gain))]
+        short = need - cover_counts(problem, chosen)
+    return chosen
+
+
+def closure(problem: Problem, chosen: np.ndarray) -> tuple[np.ndarray, list[int]]:
+    """The 3-bootstrap closure of the roots within ``chosen`` candidates.
+
+    Returns a mask over candidates (reached) and one landing order: level by level, each
+    station sees ≥ 3 roots or stations of earlier levels.
+    """
+    m = len(problem.candidates)
+    member = np.zeros(m, dtype=bool)
+    member[chosen] = True
+    reached = np.zeros(m, dtype=bool)
+    order: list[int] = []
+    while True:
+        support = problem.mutual @ reached.astype(np.int32) + problem.root_sees_candidate
+        new = member & ~reached & (support >= REQUIRED_VIEWS)
+        if not new.any():
+            return reached, order
+        order.extend(np.nonzero(new)[0].tolist())
+        reached |= new
+
+
+@dataclass
+class Localisable:
+    lower: Solve  # the last relaxation's solve
+    lp_bound: float | None  # LP of the first relaxation (no cuts)
+    stations: np.ndarray  # (K, 2) in a localisable landing order, roots first
+    cut_rounds: int
+    repaired: int  # candidates the repair added to the last relaxation optimum
+    time_s: float
+
+    @property
+    def upper(self) -> int:
+        """Stations of the localisable solution, the three roots included."""
+        return len(self.stations)
+
+    @property
+    def exact(self) -> bool:
+        return self.repaired == 0 and self.lower.optimal
+
+
+def solve_localisable(
+    problem: Problem, time_limit: float = DEFAULT_TIME_LIMIT_S, cut_rounds: int = CUT_ROUNDS
+) -> Localisable:
+    """The localisable variant: relaxation, cuts, repair (see the module docstring)."""
+    started = time.perf_counter()
+    deadline = started + time_limit
+    m = len(problem.candidates)
+    need = np.minimum(
+        REQUIRED_VIEWS, np.asarray(problem.sees.sum(axis=1)).ravel() + problem.root_sees_cell
+    )
+    base = (
+        sparse.vstack(
+            [problem.sees, problem.mutual - REQUIRED_VIEWS * sparse.identity(m, format="csr")]
+        )
+        .tocsr()
+        .astype(np.float64)
+    )
+    base_lb = np.r_[need - problem.root_sees_cell, -problem.root_sees_candidate].astype(float)
+    # Support rows start inactive: only chosen stations short of support violate theirs.
+    active = np.r_[initial_rows(problem), np.zeros(m, dtype=bool)]
+    lp, _ = solve_lazy(base, base_lb, active, False, time_limit)
+    cuts: list[sparse.csr_matrix] = []
+    rounds = 0
+    while True:
+        rows = sparse.vstack([base, *cuts]).tocsr() if cuts else base
+        lb = np.r_[base_lb, np.zeros(rows.shape[0] - base.shape[0])]
+        mask = np.r_[active, np.ones(rows.shape[0] - base.shape[0], dtype=bool)]
+        relaxed, grown = solve_lazy(rows, lb, mask, True, deadline - time.perf_counter())
+        active = grown[: base.shape[0]]
+        if relaxed.value is None:
+            break
+        reached, _ = closure(problem, relaxed.chosen)
+        unreached = relaxed.chosen[~reached[relaxed.chosen]]
+        if len(unreached) == 0 or rounds >= cut_rounds or time.perf_counter() >= deadline:
+            break
+        # x_u ≤ Σ_{k ∉ S} x_k, written as Σ_{k ∉ S} x_k − x_u ≥ 0.
+        outside = np.ones(m, dtype=bool)
+        outside[relaxed.chosen] = False
+        cols = np.nonzero(outside)[0]
+        for u in unreached:
+            data = np.r_[np.ones(len(cols)), -1.0]
+            cuts.append(
+                sparse.csr_matrix((data, (np.zeros(len(data), int), np.r_[cols, u])), (1, m))
+            )
+        rounds += 1
+    chosen = relaxed.chosen if relaxed.value is not None else np.zeros(0, dtype=np.intp)
+    chosen, order, added = _repair(problem, chosen, need)
+    stations = np.vstack([problem.roots, problem.candidates[order]])
+    return Localisable(relaxed, lp.value, stations, rounds, added, time.perf_counter() - started)
+
+
+def _repair(
+    problem: Problem, chosen: np.ndarray, need: np.ndarray
+) -> tuple[np.ndarray, list[int], int]:
+    """Add candidates until every chosen one is reached from the roots and every cell has its
+    ``need`` (roots included); returns the stations, a landing order and how many were added.
+
+    Each step adds a candidate that sees ≥ 3 reached stations (so it is reached itself): while
+    some chosen ones are unreached, the one of the REPAIR_SHORTLIST seeing the most unreached
+    whose addition reaches the most; then, while cover is short, the one adding most views.
+    """
+    chosen = np.asarray(chosen, dtype=np.intp)
+    added = 0
+    while True:
+        reached, order = closure(problem, chosen)
+        unreached = np.zeros(len(problem.candidates), dtype=bool)
+        unreached[chosen] = True
+        unreached &= ~reached
+        short = need - cover_counts(problem, chosen[reached[chosen]], with_roots=True)
+        if not unreached.any() and not (short > 0).any():
+            return chosen, order, added
+        support = problem.mutual @ reached.astype(np.int32) + problem.root_sees_candidate
+        addable = (support >= REQUIRED_VIEWS) & ~reached
+        addable[chosen] = False
+        if unreached.any() and addable.any():
+            pull = problem.mutual @ unreached.astype(np.int32)
+            shortlist = np.nonzero(addable)[0]
+            shortlist = shortlist[np.argsort(-pull[shortlist], kind="stable")][:REPAIR_SHORTLIST]
+            gains = [int(closure(problem, np.r_[chosen, k])[0].sum()) for k in shortlist]
+            pick = int(shortlist[int(np.argmax(gains))])
+        else:
+            gain = np.where(addable, problem.sees.T @ (short > 0).astype(np.int32), 0)
+            if gain.max(initial=0) <= 0:
+                # Nothing reachable helps: keep what the roots reach (the report shows cover).
+                return chosen[reached[chosen]], order, added
+            pick = int(np.argmax(gain))
+        chosen = np.r_[chosen, pick]
+        added += 1
+
+
+def cover_counts(problem: Problem, chosen: np.ndarray, with_roots: bool = False) -> np.ndarray:
+    """Per free cell, the chosen candidates (and roots) that see it."""
+    x = np.zeros(len(problem.candidates), dtype=np.int32)
+    x[chosen] = 1
+    counts = problem.sees @ x
+    return counts + problem.root_sees_cell if with_roots else counts
