@@ -1,8 +1,13 @@
 """Run the deployment law headless on point-mass multirotors and score it against ground truth.
 
 One seed prints the JSON summary (and writes it with --json, figures with --out). A sweep
-(--seeds A-B) runs every seed, one process per core, and prints min, median and max of each
-numeric metric; --json then holds every run and the statistics.
+(--seeds A-B, and --scenario A,B for several floors) runs every seed on Dask distributed
+(``gcs.sweep``): a LocalCluster of --workers processes by default, --scheduler tcp://HOST:8786
+for a running cluster, --workers 0 in this process. It prints min, median and max of each
+numeric metric per scenario and the seeds that failed for good (retried first, never dropped);
+--json then holds every run and the statistics; --out DIR writes the table (sweep.csv, and
+sweep.parquet with pyarrow: one row per scenario and seed, every summary key) and the
+distribution plot (sweep.png).
 """
 
 from __future__ import annotations
@@ -10,9 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -21,7 +24,11 @@ from sim_vehicle.world import load_world
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="paper", help="bundled name or YAML file")
+    parser.add_argument(
+        "--scenario",
+        default="paper",
+        help="bundled name or YAML file (a sweep takes several, comma-separated)",
+    )
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     seeds.add_argument("--seeds", metavar="A-B", type=_seed_range, help="sweep seeds A..B")
@@ -34,9 +41,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "DISTANCE_SENSOR sectors), not the scenario's ray scan",
     )
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
-    parser.add_argument("--out", metavar="DIR", type=Path, help="write figures to DIR")
     parser.add_argument(
-        "--jobs", type=int, default=os.cpu_count() or 1, help="processes for a sweep"
+        "--out", metavar="DIR", type=Path, help="write figures (a sweep: table and plot) to DIR"
+    )
+    parser.add_argument(
+        "--workers",
+        "--jobs",
+        dest="workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="sweep: LocalCluster worker processes (default: one per core; 0: this process)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="sweep: run on this Dask scheduler (tcp://HOST:8786) instead of a LocalCluster",
+    )
+    parser.add_argument(
+        "--retries",
+        type=int,
+        default=2,
+        help="sweep: attempts beyond the first for a seed that fails or loses its worker",
     )
 
 
@@ -52,9 +77,10 @@ def _seed_range(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    world = load_world(args.scenario)  # validate before any work
     if args.seeds:
-        return _sweep(args)
+        worlds = [load_world(ref) for ref in args.scenario.split(",")]  # validate first
+        return _sweep(args, worlds)
+    world = load_world(args.scenario)  # validate before any work
     result = _simulate_with_progress(world, args.seed, args.uavs, args.proximity_sectors)
     summary = result.summary
     print(json.dumps(summary, indent=2))
@@ -89,56 +115,53 @@ def _simulate_with_progress(world, seed: int, uavs: int | None, proximity: int |
         )
 
 
-def _one(scenario: str, seed: int, uavs: int | None, proximity: int | None = None) -> dict:
-    from .simulate import simulate
+def _sweep(args: argparse.Namespace, worlds: list) -> int:
+    from .sweep import run_sweep, statistics_by_scenario
 
-    world = load_world(scenario)
-    return simulate(world, seed=seed, uavs=uavs, proximity_sectors=proximity).summary
-
-
-def _sweep(args: argparse.Namespace) -> int:
-    summaries: list[dict] = []
-    with (
-        ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool,
-        Progress(
-            TextColumn(f"{args.scenario} seeds"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total}"),
-            TimeRemainingColumn(),
-            disable=not sys.stderr.isatty(),
-        ) as progress,
-    ):
-        task = progress.add_task("sweep", total=len(args.seeds))
-        futures = [
-            pool.submit(_one, args.scenario, s, args.uavs, args.proximity_sectors)
-            for s in args.seeds
-        ]
-        for future in futures:
-            summaries.append(future.result())
-            progress.advance(task)
-    stats = sweep_statistics(summaries)
-    _print_sweep(summaries, stats)
+    names = ",".join(w.spec.name for w in worlds)
+    with Progress(
+        TextColumn(f"{names} seeds"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeRemainingColumn(),
+        disable=not sys.stderr.isatty(),
+    ) as progress:
+        task = progress.add_task("sweep", total=len(args.seeds) * len(worlds))
+        sweep = run_sweep(
+            worlds,
+            args.seeds,
+            uavs=args.uavs,
+            proximity=args.proximity_sectors,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            retries=args.retries,
+            on_done=lambda _row: progress.advance(task),
+        )
+    by_scenario = statistics_by_scenario(sweep)
+    for name, stats in by_scenario.items():
+        if len(by_scenario) > 1:
+            print(f"== {name}")
+        _print_sweep([r for r in sweep.ok if r["scenario"] == name], stats)
+    for row in sweep.failed:
+        print(f"seed {row['seed']} ({row['scenario']}) failed: {row['error']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"runs": summaries, "statistics": stats}, indent=2) + "\n")
-    return 0 if all(s["completion_time_s"] is not None for s in summaries) else 1
-
-
-def sweep_statistics(summaries: list[dict]) -> dict[str, dict[str, float | None]]:
-    """min / median / max of every numeric metric (None values are counted, not averaged)."""
-    stats: dict[str, dict[str, float | None]] = {}
-    for key in summaries[0]:
-        values = [s[key] for s in summaries]
-        numbers = [float(v) for v in values if isinstance(v, int | float) and v is not None]
-        if not numbers or key == "seed":
-            continue
-        stats[key] = {
-            "min": min(numbers),
-            "median": statistics.median(numbers),
-            "max": max(numbers),
-            "missing": sum(v is None for v in values),
+        # "statistics" as before for one scenario; every scenario's under statistics_by_scenario.
+        document = {
+            "runs": sweep.summaries(),
+            "failed": sweep.failed,
+            "statistics": next(iter(by_scenario.values())) if len(by_scenario) == 1 else {},
+            "statistics_by_scenario": by_scenario,
         }
-    return stats
+        args.json.write_text(json.dumps(document, indent=2) + "\n")
+    if args.out:
+        from .sweep import plot_distributions, write_table
+
+        plot = plot_distributions(sweep, args.out / "sweep.png")
+        for path in [*write_table(sweep, args.out), plot]:
+            print(f"wrote {path}", file=sys.stderr)
+    completed = all(r["completion_time_s"] is not None for r in sweep.ok)
+    return 0 if completed and not sweep.failed else 1
 
 
 def _print_sweep(summaries: list[dict], stats: dict) -> None:
@@ -148,5 +171,5 @@ def _print_sweep(summaries: list[dict], stats: dict) -> None:
             f"{key:<28} {row['min']:>10.4g} {row['median']:>10.4g} {row['max']:>10.4g} "
             f"{row['missing']:>8}"
         )
-    failed = [s["seed"] for s in summaries if s["completion_time_s"] is None]
+    failed = [s["seed"] for s in summaries if s.get("completion_time_s") is None]
     print(f"seeds not completed: {failed or 'none'}")
