@@ -37,9 +37,13 @@ other. (support) says a chosen station sees ≥ 3 chosen ones: necessary, not su
 groups may support each other with no path from the roots). When the optimum S is not
 localisable (closure C ≠ S, unreached U = S ∖ C), the cut says a station of U needs a station
 outside S: every subset of S has its closure inside C, so it is valid for every localisable
-solution. After the cut rounds, the last relaxation optimum is a lower bound; if still not
-localisable a greedy repair adds candidates that see ≥ 3 of the closure and extend it most,
-until every station is reached: an upper bound. ``exact`` says the two met.
+solution. Each round's optimum is repaired greedily (add candidates that see ≥ 3 of the
+closure, those extending it most first, until every station is reached and every cell has its
+b_i): the fewest repaired stations are an upper bound, the best dual bound of the rounds a
+lower bound; ``exact`` says the two met. Cut rounds stop at CUT_ROUNDS or the time limit. If
+no repair reaches full cover, ``covers`` is False; ``cover_exists`` says whether any
+localisable cover exists at all: whether the closure of every candidate covers the floor
+(a bay more than r from any three reachable sites has none).
 
 The oracle ignores the planner's 3 m minimum spacing and the site-order rules of a live
 deployment: it is a bound, not a plan to fly.
@@ -47,6 +51,7 @@ deployment: it is a bound, not a plan to fly.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -62,7 +67,7 @@ from .metrics import REQUIRED_VIEWS
 from .scenario import Mission, mission_of
 
 DEFAULT_TIME_LIMIT_S = 120.0  # per solve; the report says whether it was proven optimal
-CUT_ROUNDS = 3  # localisable variant: relaxation re-solves with new cuts, at most
+CUT_ROUNDS = 10  # localisable variant: relaxation re-solves with new cuts, at most
 ROW_BATCH_MIN = 500  # row generation adds at least this many violated rows a round (if any)
 REPAIR_SHORTLIST = 40  # candidates whose closure gain is computed per repair step
 
@@ -314,30 +319,46 @@ def closure(problem: Problem, chosen: np.ndarray) -> tuple[np.ndarray, list[int]
 
 @dataclass
 class Localisable:
-    lower: Solve  # the last relaxation's solve
-    lp_bound: float | None  # LP of the first relaxation (no cuts)
-    stations: np.ndarray  # (K, 2) in a localisable landing order, roots first
+    """The localisable variant's bounds; station counts include the three roots."""
+
+    lower_bound: float | None  # the relaxations' best dual bound, roots included
+    relaxation_stations: int | None  # the last relaxation optimum, roots included
+    lp_bound: float | None  # LP of the first relaxation (no cuts), roots included
+    stations: np.ndarray  # (K, 2) the best repaired solution, in a localisable landing order
+    covers: bool  # the stations give every cell its b_i
+    cover_exists: bool  # the closure of every candidate does (see the module docstring)
     cut_rounds: int
-    repaired: int  # candidates the repair added to the last relaxation optimum
+    repaired: int  # candidates the repair added to that solution's relaxation optimum
+    proven: bool  # the last relaxation was solved to optimality
     time_s: float
 
     @property
     def upper(self) -> int:
-        """Stations of the localisable solution, the three roots included."""
+        """Stations of the best localisable solution, the three roots included."""
         return len(self.stations)
 
     @property
     def exact(self) -> bool:
-        return self.repaired == 0 and self.lower.optimal
+        """The solution meets the lower bound: it is the localisable optimum."""
+        return (
+            self.covers
+            and self.lower_bound is not None
+            and self.upper <= math.ceil(self.lower_bound - 1e-6)
+        )
 
 
 def solve_localisable(
     problem: Problem, time_limit: float = DEFAULT_TIME_LIMIT_S, cut_rounds: int = CUT_ROUNDS
 ) -> Localisable:
-    """The localisable variant: relaxation, cuts, repair (see the module docstring)."""
+    """The localisable variant: relaxation, cuts, repair (see the module docstring).
+
+    Every round's optimum is repaired, the fewest stations kept; the dual bounds only rise as
+    cuts are added, the best one is kept.
+    """
     started = time.perf_counter()
     deadline = started + time_limit
     m = len(problem.candidates)
+    roots = len(problem.roots)
     need = np.minimum(
         REQUIRED_VIEWS, np.asarray(problem.sees.sum(axis=1)).ravel() + problem.root_sees_cell
     )
@@ -354,6 +375,10 @@ def solve_localisable(
     lp, _ = solve_lazy(base, base_lb, active, False, time_limit)
     cuts: list[sparse.csr_matrix] = []
     rounds = 0
+    best: tuple[np.ndarray, list[int], int] | None = None
+    lower: float | None = None
+    relaxed_count: int | None = None
+    proven = False
     while True:
         rows = sparse.vstack([base, *cuts]).tocsr() if cuts else base
         lb = np.r_[base_lb, np.zeros(rows.shape[0] - base.shape[0])]
@@ -362,6 +387,12 @@ def solve_localisable(
         active = grown[: base.shape[0]]
         if relaxed.value is None:
             break
+        relaxed_count, proven = int(relaxed.value) + roots, relaxed.optimal
+        if relaxed.bound is not None:
+            lower = max(lower or 0.0, relaxed.bound + roots)
+        repaired = _repair(problem, relaxed.chosen, need)
+        if best is None or len(repaired[1]) < len(best[1]):
+            best = repaired
         reached, _ = closure(problem, relaxed.chosen)
         unreached = relaxed.chosen[~reached[relaxed.chosen]]
         if len(unreached) == 0 or rounds >= cut_rounds or time.perf_counter() >= deadline:
@@ -376,10 +407,24 @@ def solve_localisable(
                 sparse.csr_matrix((data, (np.zeros(len(data), int), np.r_[cols, u])), (1, m))
             )
         rounds += 1
-    chosen = relaxed.chosen if relaxed.value is not None else np.zeros(0, dtype=np.intp)
-    chosen, order, added = _repair(problem, chosen, need)
-    stations = np.vstack([problem.roots, problem.candidates[order]])
-    return Localisable(relaxed, lp.value, stations, rounds, added, time.perf_counter() - started)
+    if best is None:
+        best = _repair(problem, np.zeros(0, dtype=np.intp), need)
+    _, order, added = best
+    counts = cover_counts(problem, np.array(order, dtype=np.intp), with_roots=True)
+    everything = np.nonzero(closure(problem, np.arange(m))[0])[0]
+    exists = bool((cover_counts(problem, everything, with_roots=True) >= need).all())
+    return Localisable(
+        lower_bound=lower,
+        relaxation_stations=relaxed_count,
+        lp_bound=None if lp.value is None else lp.value + roots,
+        stations=np.vstack([problem.roots, problem.candidates[order]]),
+        covers=bool((counts >= need).all()),
+        cover_exists=exists,
+        cut_rounds=rounds,
+        repaired=added,
+        proven=proven,
+        time_s=time.perf_counter() - started,
+    )
 
 
 def _repair(

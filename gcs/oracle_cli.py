@@ -120,14 +120,13 @@ def compute(
             if problem.radius == (world.spec.uwb.los_range_m)
             else None
         )
-        lower = None if loc.lower.bound is None else loc.lower.bound + len(problem.roots)
         report["localisable"] = {
             "stations": loc.upper,
-            "relaxation_stations": (
-                None if loc.lower.value is None else int(loc.lower.value) + len(problem.roots)
-            ),
-            "lower_bound": _round(lower),
-            "lp_bound": _round(None if loc.lp_bound is None else loc.lp_bound + 3),
+            "relaxation_stations": loc.relaxation_stations,
+            "lower_bound": _round(loc.lower_bound),
+            "lp_bound": _round(loc.lp_bound),
+            "covers": loc.covers,
+            "cover_exists": loc.cover_exists,
             "exact": loc.exact,
             "cut_rounds": loc.cut_rounds,
             "repair_added": loc.repaired,
