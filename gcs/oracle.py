@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage, sparse
-from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.optimize import Bounds, LinearConstraint, linprog, milp
 from scipy.spatial import cKDTree
 
 from sim_vehicle.world import World
@@ -69,6 +69,7 @@ from .scenario import Mission, mission_of
 DEFAULT_TIME_LIMIT_S = 120.0  # per solve; the report says whether it was proven optimal
 CUT_ROUNDS = 10  # localisable variant: relaxation re-solves with new cuts, at most
 ROW_BATCH_MIN = 500  # row generation adds at least this many violated rows a round (if any)
+LP_STALL = 1e-4  # relative: an LP whose value rose less over two rounds stops (a lower bound)
 REPAIR_SHORTLIST = 40  # candidates whose closure gain is computed per repair step
 
 
@@ -197,24 +198,36 @@ def build_problem(
 def _solve(
     rows: sparse.csr_matrix, lb: np.ndarray, m: int, integral: bool, time_limit: float
 ) -> Solve:
-    """min Σ x s.t. ``rows x ≥ lb``, 0 ≤ x ≤ 1 (binary if ``integral``), by HiGHS."""
-    constraints = [LinearConstraint(rows, lb, np.inf)] if rows.shape[0] else []
+    """min Σ x s.t. ``rows x ≥ lb``, 0 ≤ x ≤ 1 (binary if ``integral``), by HiGHS: the MILP
+    through ``scipy.optimize.milp``, the LP through ``linprog``'s dual simplex (on these
+    dense rows several times faster than milp's LP path)."""
     started = time.perf_counter()
+    limit = max(1.0, time_limit)
+    if not integral:
+        res = linprog(
+            np.ones(m), A_ub=-rows if rows.shape[0] else None,
+            b_ub=-lb if rows.shape[0] else None, bounds=(0, 1), method="highs-ds",
+            options={"time_limit": limit},
+        )  # fmt: skip
+        elapsed = time.perf_counter() - started
+        if res.x is None:
+            return Solve(None, None, False, elapsed, res.message)
+        value = float(res.fun)
+        return Solve(value, value, res.status == 0, elapsed, res.message, x=res.x)
+    constraints = [LinearConstraint(rows, lb, np.inf)] if rows.shape[0] else []
     res = milp(
         np.ones(m),
         constraints=constraints,
-        integrality=np.full(m, 1 if integral else 0),
+        integrality=np.ones(m),
         bounds=Bounds(0, 1),
-        options={"time_limit": max(1.0, time_limit)},
+        options={"time_limit": limit},
     )
     elapsed = time.perf_counter() - started
     if res.x is None:
         return Solve(None, None, False, elapsed, res.message)
-    bound = getattr(res, "mip_dual_bound", None) if integral else float(res.fun)
+    bound = getattr(res, "mip_dual_bound", None)
     if bound is None or not np.isfinite(bound):
         bound = None
-    if not integral:
-        return Solve(float(res.fun), bound, res.status == 0, elapsed, res.message, x=res.x)
     chosen = np.nonzero(res.x > 0.5)[0]
     return Solve(float(len(chosen)), bound, res.status == 0, elapsed, res.message, chosen, res.x)
 
@@ -228,16 +241,22 @@ def solve_lazy(
 ) -> tuple[Solve, np.ndarray]:
     """min Σ x s.t. ``rows x ≥ lb``, solved on the ``active`` rows and grown by row generation.
 
-    Each round solves on the active rows, then adds every row the solution violates, until it
+    Each round solves on the active rows, then adds the rows the solution violates, until it
     violates none: the solution is then feasible for all rows, and optimal for them when the
-    last round's solve was (fewer rows only lower the optimum, so every round's dual bound
-    bounds the full problem too). The floor's cells far outnumber the binding ones: the paper
-    floor's 6 M non-zeros at once take HiGHS minutes for the LP alone.
+    last round's solve was. Fewer rows only lower the optimum, so every round's value (LP) or
+    dual bound (MILP) bounds the full problem from below. The floor's cells far outnumber the
+    binding ones: the paper floor's 6 M non-zeros at once take HiGHS minutes for the LP alone.
+
+    The LP stops early once its value has stalled (LP_STALL over two rounds): the last rounds
+    add a handful of rows each and move the value by < 1e-4; ``feasible`` then says False and
+    the value is still a valid lower bound.
     """
     m = rows.shape[1]
     active = active.copy()
     deadline = time.perf_counter() + time_limit
     spent, rounds = 0.0, 0
+    history: list[float] = []
+    tolerance = 1e-6 if integral else 1e-5  # the LP's own feasibility tolerance is ~1e-7
     while True:
         rounds += 1
         solve = _solve(rows[active], lb[active], m, integral, deadline - time.perf_counter())
@@ -245,18 +264,25 @@ def solve_lazy(
         if solve.x is None:
             solve.time_s, solve.rounds = spent, rounds
             return solve, active
-        violated = (rows @ solve.x < lb - 1e-6) & ~active
-        if not violated.any() or time.perf_counter() >= deadline:
+        history.append(solve.value)
+        violated = (rows @ solve.x < lb - tolerance) & ~active
+        stalled = (
+            not integral
+            and len(history) >= 3
+            and history[-1] - history[-3] <= LP_STALL * max(1.0, history[-1])
+        )
+        if not violated.any() or stalled or time.perf_counter() >= deadline:
             solve.time_s, solve.rounds = spent, rounds
             solve.feasible = not violated.any()
             solve.optimal = solve.optimal and solve.feasible
             return solve, active
         # A fractional solution violates thousands of rows at once, most of them implied by
-        # the worst: take the worst ones, as many as are active already at most.
+        # the worst: take the worst ones, a quarter of those active at most.
         worst = np.nonzero(violated)[0]
-        if len(worst) > max(ROW_BATCH_MIN, int(active.sum())):
+        batch = max(ROW_BATCH_MIN, int(active.sum()) // 4)
+        if len(worst) > batch:
             slack = (rows[worst] @ solve.x) - lb[worst]
-            worst = worst[np.argsort(slack, kind="stable")[: max(ROW_BATCH_MIN, int(active.sum()))]]
+            worst = worst[np.argsort(slack, kind="stable")[:batch]]
         active[worst] = True
 
 
@@ -272,14 +298,23 @@ def initial_rows(problem: Problem) -> np.ndarray:
 
 
 def solve_cover(problem: Problem, time_limit: float = DEFAULT_TIME_LIMIT_S) -> tuple[Solve, Solve]:
-    """The cover MILP and its LP relaxation, each by row generation."""
+    """The cover MILP and its LP relaxation, each by row generation.
+
+    The MILP starts from the rows the LP ended with (those that bind). Its lower bound is the
+    better of HiGHS's dual bound and the LP's value (both bound the full problem); a cover
+    that meets ⌈bound⌉ is proven optimal whatever HiGHS's own bound on fewer rows said.
+    """
     rows, lb = problem.sees.astype(np.float64).tocsr(), problem.need.astype(float)
-    active = initial_rows(problem)
-    lp, _ = solve_lazy(rows, lb, active, False, time_limit)
-    cover, _ = solve_lazy(rows, lb, active, True, time_limit)
+    lp, lp_rows = solve_lazy(rows, lb, initial_rows(problem), False, time_limit)
+    cover, _ = solve_lazy(rows, lb, lp_rows, True, time_limit)
     if cover.value is not None and not cover.feasible:  # out of time: make it a cover
         cover.chosen = _fill(problem, cover.chosen, problem.need)
         cover.value = float(len(cover.chosen))
+        cover.feasible = True
+    bounds = [b for b in (cover.bound, lp.value) if b is not None]
+    cover.bound = max(bounds) if bounds else None
+    if cover.value is not None and cover.bound is not None:
+        cover.optimal = cover.optimal or cover.value <= math.ceil(cover.bound - 1e-6)
     return cover, lp
 
 
@@ -372,11 +407,11 @@ def solve_localisable(
     base_lb = np.r_[need - problem.root_sees_cell, -problem.root_sees_candidate].astype(float)
     # Support rows start inactive: only chosen stations short of support violate theirs.
     active = np.r_[initial_rows(problem), np.zeros(m, dtype=bool)]
-    lp, _ = solve_lazy(base, base_lb, active, False, time_limit)
+    lp, active = solve_lazy(base, base_lb, active, False, time_limit)
     cuts: list[sparse.csr_matrix] = []
     rounds = 0
     best: tuple[np.ndarray, list[int], int] | None = None
-    lower: float | None = None
+    lower: float | None = None if lp.value is None else lp.value + roots
     relaxed_count: int | None = None
     proven = False
     while True:
