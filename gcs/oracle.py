@@ -39,7 +39,9 @@ localisable (closure C ≠ S, unreached U = S ∖ C), the cut says a station of 
 outside S: every subset of S has its closure inside C, so it is valid for every localisable
 solution. Each round's optimum is repaired greedily (add candidates that see ≥ 3 of the
 closure, those extending it most first, until every station is reached and every cell has its
-b_i): the fewest repaired stations are an upper bound, the best dual bound of the rounds a
+b_i), then pruned (stations dropped, last first, while cover and order hold); so is a greedy
+cover grown from the roots alone, the planner's way on ground truth. The fewest stations of
+these are an upper bound, the best dual bound of the rounds a
 lower bound; ``exact`` says the two met. Cut rounds stop at CUT_ROUNDS or the time limit. If
 no repair reaches full cover, ``covers`` is False; ``cover_exists`` says whether any
 localisable cover exists at all: whether the closure of every candidate covers the floor
@@ -308,7 +310,8 @@ def solve_cover(problem: Problem, time_limit: float = DEFAULT_TIME_LIMIT_S) -> t
     lp, lp_rows = solve_lazy(rows, lb, initial_rows(problem), False, time_limit)
     cover, _ = solve_lazy(rows, lb, lp_rows, True, time_limit)
     if cover.value is not None and not cover.feasible:  # out of time: make it a cover
-        cover.chosen = _fill(problem, cover.chosen, problem.need)
+        filled = _fill(problem, cover.chosen, problem.need)
+        cover.chosen = np.array(_prune(problem, filled.tolist(), problem.need, False), np.intp)
         cover.value = float(len(cover.chosen))
         cover.feasible = True
     bounds = [b for b in (cover.bound, lp.value) if b is not None]
@@ -426,7 +429,8 @@ def solve_localisable(
         if relaxed.bound is not None:
             lower = max(lower or 0.0, relaxed.bound + roots)
         repaired = _repair(problem, relaxed.chosen, need)
-        if best is None or len(repaired[1]) < len(best[1]):
+        repaired = (repaired[0], _prune(problem, repaired[1], need, True), repaired[2])
+        if best is None or _rank(problem, repaired[1], need) < _rank(problem, best[1], need):
             best = repaired
         reached, _ = closure(problem, relaxed.chosen)
         unreached = relaxed.chosen[~reached[relaxed.chosen]]
@@ -442,8 +446,10 @@ def solve_localisable(
                 sparse.csr_matrix((data, (np.zeros(len(data), int), np.r_[cols, u])), (1, m))
             )
         rounds += 1
-    if best is None:
-        best = _repair(problem, np.zeros(0, dtype=np.intp), need)
+    # The planner's way on ground truth (greedy, localisable by construction): often fewer.
+    greedy = _prune(problem, _repair(problem, np.zeros(0, dtype=np.intp), need)[1], need, True)
+    if best is None or _rank(problem, greedy, need) < _rank(problem, best[1], need):
+        best = (np.array(greedy, dtype=np.intp), greedy, len(greedy))
     _, order, added = best
     counts = cover_counts(problem, np.array(order, dtype=np.intp), with_roots=True)
     everything = np.nonzero(closure(problem, np.arange(m))[0])[0]
@@ -492,13 +498,40 @@ def _repair(
             gains = [int(closure(problem, np.r_[chosen, k])[0].sum()) for k in shortlist]
             pick = int(shortlist[int(np.argmax(gains))])
         else:
-            gain = np.where(addable, problem.sees.T @ (short > 0).astype(np.int32), 0)
+            helps = problem.sees.T @ (short > 0).astype(np.int32)
+            gain = np.where(addable, helps, 0)
             if gain.max(initial=0) <= 0:
-                # Nothing reachable helps: keep what the roots reach (the report shows cover).
-                return chosen[reached[chosen]], order, added
+                # The sites that would help are not reachable yet: step towards them.
+                toward = np.where(addable, problem.mutual @ (helps > 0).astype(np.int32), 0)
+                if toward.max(initial=0) <= 0:
+                    return chosen[reached[chosen]], order, added  # the report shows cover
+                gain = toward
             pick = int(np.argmax(gain))
         chosen = np.r_[chosen, pick]
         added += 1
+
+
+def _rank(problem: Problem, order: list[int], need: np.ndarray) -> tuple[bool, int]:
+    """Sort key of localisable solutions: full cover first, then fewer stations."""
+    counts = cover_counts(problem, np.array(order, dtype=np.intp), with_roots=True)
+    return (not bool((counts >= need).all()), len(order))
+
+
+def _prune(problem: Problem, order: list[int], need: np.ndarray, localisable: bool) -> list[int]:
+    """Drop stations, last-placed first, while cover (and, if asked, localisability) holds:
+    repair and greedy fill leave stations that later ones made redundant."""
+    keep = list(order)
+    for k in reversed(list(order)):
+        trial = np.array([j for j in keep if j != k], dtype=np.intp)
+        if not (cover_counts(problem, trial, with_roots=localisable) >= need).all():
+            continue
+        if not localisable:
+            keep = trial.tolist()
+            continue
+        reached, new_order = closure(problem, trial)
+        if int(reached.sum()) == len(trial):
+            keep = new_order
+    return keep
 
 
 def cover_counts(problem: Problem, chosen: np.ndarray, with_roots: bool = False) -> np.ndarray:
