@@ -10,6 +10,7 @@ import subprocess
 import threading
 import time
 
+import psutil
 import pyarrow.parquet as pq
 import pytest
 from distributed import Client, LocalCluster
@@ -24,6 +25,14 @@ SEEDS = [1, 2, 3, 4]
 def _outcome(summary: dict) -> dict:
     """A summary without what depends on the machine (wall time and realtime factor)."""
     return {k: v for k, v in summary.items() if k not in TIMING_KEYS}
+
+
+def _dead(pid: int) -> bool:
+    """The process is gone, or a zombie its nanny has not reaped yet."""
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +87,7 @@ def test_a_worker_killed_mid_sweep_loses_no_seed(world, single_process, client):
     sweep = run_sweep([world], SEEDS, client=client)
     killer.join()
     assert killed, "no worker was busy to kill"
-    with pytest.raises(ProcessLookupError):
-        os.kill(killed[0], 0)  # really gone
+    assert _dead(killed[0])  # really gone
     assert [(r["seed"], r["status"]) for r in sweep.rows] == [(s, "ok") for s in SEEDS]
     assert {s["seed"]: _outcome(s) for s in sweep.summaries()} == single_process
 
