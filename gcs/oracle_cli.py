@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -144,6 +145,23 @@ def compute(
         report["online_source"] = "given"
     report["online_stations"] = online
     best = report["cover"]["stations"]
+    # A localisable cover is a cover: when the cover MILP stopped at its time limit with a worse
+    # incumbent, the localisable solution is the best integer cover the oracle knows.
+    report["cover"]["best_source"] = "cover MILP"
+    loc_report = report.get("localisable")
+    if (
+        loc_report
+        and loc_report["covers"]
+        and loc_report["stations"]
+        and (best is None or loc_report["stations"] < best)
+    ):
+        best = loc_report["stations"]
+        report["cover"]["best_source"] = "localisable solution"
+    report["cover"]["best_integer"] = best
+    lower = report["cover"]["dual_bound"] or report["cover"]["lp_bound"]
+    report["online_ratio_lower_bound"] = _round(
+        online / math.ceil(lower - 1e-6) if lower else None, 3
+    )
     report["online_ratio"] = _round(online / best if best else None, 3)
     if localisable and report["localisable"]["stations"]:
         report["online_ratio_localisable"] = _round(online / report["localisable"]["stations"], 3)
@@ -179,7 +197,8 @@ def print_table(report: dict) -> None:
     ratio = report["online_ratio"]
     print(
         f"FireField online ({report['online_source']}): {report['online_stations']} stations, "
-        f"{fmt(ratio, '.3f')} × the cover optimum"
+        f"{fmt(ratio, '.3f')} × the best integer cover ({c['best_integer']}, from the "
+        f"{c['best_source']}), {fmt(report['online_ratio_lower_bound'], '.3f')} × its lower bound"
         + (
             f", {report['online_ratio_localisable']:.3f} × the localisable solution"
             if "online_ratio_localisable" in report
