@@ -19,6 +19,7 @@ import sys
 import termios
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,14 @@ from tests.util import REPO_ROOT, free_port, module_command, subprocess_env
 
 SPEEDUP = 3.0  # simulated seconds per wall second in these tests
 PERIODIC_EVENTS = {"loop_health"}  # written while the GCS lives, whether it gets on or not
+
+
+STORY_EVENTS = {
+    "deployment_start", "exploration_complete", "plan_complete", "cover_complete", "deployed",
+    "uav_lost", "uav_regained", "vehicle_resumes", "vehicle_not_resumable", "site_assigned",
+    "station_registered", "velocity_response", "launch_retry", "spare_parked",
+    "left_velocity_control", "run_end",
+}  # fmt: skip
 
 
 def wait_for(
@@ -209,6 +218,19 @@ class Gcs:
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())
+
+    def story(self, lines: int = 40) -> str:
+        """What a failed run did, for the assertion's message: CI keeps no run directory."""
+        events = self.events()
+        kinds = Counter(e["event"] for e in events)
+        told = [
+            e for e in events
+            if e["event"] in STORY_EVENTS or "fail" in e["event"] or "error" in e["event"]
+        ]  # fmt: skip
+        text = [f"events: {dict(kinds.most_common())}"]
+        text += [json.dumps(e)[:300] for e in told[-60:]]
+        text += ["--- gcs output (tail) ---", *self.output().splitlines()[-lines:]]
+        return "\n".join(text)
 
     def kill(self) -> None:
         if self.proc.poll() is None:

@@ -69,7 +69,7 @@ def test_deploy_small(flavor: str, loss: float, tmp_path: Path, simulate_keys: s
         sim.kill()
     out = gcs.output()
     assert "Traceback" not in out, out
-    assert code in (0, 1), out  # 1: the objective was not met in time (engine tuning)
+    assert code in (0, 1), gcs.story()  # 1: the objective was not met in time (engine tuning)
     summary = gcs.summary()
     print(json.dumps({k: v for k, v in summary.items() if k not in ("vehicles", "links")}))
 
@@ -80,7 +80,9 @@ def test_deploy_small(flavor: str, loss: float, tmp_path: Path, simulate_keys: s
     assert summary["uavs"] == 8
     assert summary["commands_sent"] > 8 * 3  # rates, arm, takeoff, mode, land at least
     assert 0.0 <= summary["late_ticks_fraction"] < 1.0
-    assert summary["base_stations"] >= 4, "the first three and at least one flown station"
+    assert summary["base_stations"] >= 4, (
+        "the first three and at least one flown station\n" + gcs.story()
+    )
     if code == 0:
         assert summary["gcs_cover_time_s"] is not None
         assert summary["exit_reason"].startswith("deployed")
