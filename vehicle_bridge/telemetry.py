@@ -326,6 +326,7 @@ class Telemetry:
         "distance_sensors",
         "ekf_origin",
         "estimator_flags",
+        "ground_down",
         "landed_state",
         "last_heartbeat",
         "link_quality",
@@ -346,6 +347,9 @@ class Telemetry:
         self.position_ned: tuple[float, float, float] | None = None
         self.velocity_ned: tuple[float, float, float] | None = None
         self.position_time: float | None = None
+        #: Local down (m) where the vehicle last stood: an estimator's ground is not its origin
+        #: (PX4 SIH's baro-aided height wanders ±0.5 m at rest).
+        self.ground_down: float | None = None
         self.attitude: tuple[float, float, float] | None = None
         self.attitude_time: float | None = None
         self.armed = False
@@ -403,8 +407,10 @@ class Telemetry:
 
     @property
     def altitude(self) -> float | None:
-        """Height above the local origin, m (−down)."""
-        return None if self.position_ned is None else -self.position_ned[2]
+        """Height above the ground it last stood on, m (above the local origin until then)."""
+        if self.position_ned is None:
+            return None
+        return (self.ground_down or 0.0) - self.position_ned[2]
 
     def as_dict(self) -> dict[str, object]:
         """A JSON-friendly snapshot (for logs and status displays)."""
@@ -430,6 +436,8 @@ class Telemetry:
 
 def on_local_position_ned(t: Telemetry, msg, now: float) -> None:
     t.position_ned = (msg.x, msg.y, msg.z)
+    if not t.armed:  # a disarmed multicopter stands on the ground
+        t.ground_down = msg.z
     t.velocity_ned = (msg.vx, msg.vy, msg.vz)
     t.position_time = now
 

@@ -83,7 +83,7 @@ class Autopilot:
         t = vehicle.telemetry
 
         def reached() -> bool:
-            return t.position_ned is not None and -t.position_ned[2] >= target
+            return (t.altitude or 0.0) >= target
 
         await vehicle.wait_until(reached, self.takeoff_timeout, f"altitude {target:.2f} m")
 
