@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 import shapely
+from scipy.ndimage import label
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -40,6 +41,11 @@ from .visibility import DiscStencil
 FINE_FACTOR = 10  # surface raster cells per grid cell (0.05 m on the 0.5 m grid)
 SURFACE_JOIN_M = 0.6  # join hits of neighbouring sectors closer than this: one surface
 SCANNED_CLOSE_M = 1.0  # an unknown boundary scanned from this close is as known as it gets
+# An unknown pocket no larger than this, enclosed by known cells, hides nothing a UAV could
+# enter (its clearance disc is 0.9 m wide) or a station needs: it draws no explorer. Coarse
+# proximity sectors leave such pockets inside pillars they swept past, which explorers then
+# circled for the rest of a run.
+ENCLOSED_POCKET_M2 = 1.0
 
 _NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 
@@ -167,7 +173,21 @@ class BeliefMap:
         with no traversable cell that close can never be reached and draws none.
         """
         boundary = self.known_free & ~self.occupied & ~self.scanned_close  # next to unknown?
-        return kernels.frontier(self.unknown, boundary, traversable, self._close_reach)
+        return kernels.frontier(self._open_unknown(), boundary, traversable, self._close_reach)
+
+    def _open_unknown(self) -> np.ndarray:
+        """Unknown cells less the small pockets enclosed by known ones (ENCLOSED_POCKET_M2)."""
+        unknown = self.unknown
+        pockets, count = label(unknown, structure=np.ones((3, 3), dtype=bool))
+        if count == 0:
+            return unknown
+        sizes = np.bincount(pockets.ravel(), minlength=count + 1)
+        # A pocket touching the outside or the grid's edge is not enclosed.
+        open_ids = np.unique(pockets[_dilate(~self.inside) | _edge(pockets.shape)])
+        small = sizes * self.resolution**2 <= ENCLOSED_POCKET_M2
+        small[0] = False
+        small[open_ids] = False
+        return unknown & ~small[pockets]
 
     # ----- learning from scans ---------------------------------------------------------------
     def integrate_scans(
@@ -431,3 +451,19 @@ def descend(fields: np.ndarray, layers: np.ndarray, cells: np.ndarray, steps: in
         fields, np.ascontiguousarray(layers, dtype=np.int64),
         np.ascontiguousarray(cells, dtype=np.int64), steps, _NEIGHBOURS,
     )  # fmt: skip
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by one cell in each of the 8 directions."""
+    grown = mask.copy()
+    padded = np.pad(mask, 1)
+    h, w = mask.shape
+    for dr, dc in _NEIGHBOURS:
+        grown |= padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
+    return grown
+
+
+def _edge(shape: tuple[int, int]) -> np.ndarray:
+    edge = np.zeros(shape, dtype=bool)
+    edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
+    return edge

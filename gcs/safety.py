@@ -10,6 +10,11 @@ those of a command held ``hold_s`` (``gcs.law.held_braking_curve``): the worst s
 a setpoint the ground station allows, plus each vehicle's own lag in following it
 (``gcs.response``: measured in flight, assumed ``lag_s`` until then).
 
+The floor's outline is a wall the GCS knows without sensing it: its nearest point is one more
+obstacle point of every UAV. A UAV the filter finds outside the outline (a lagging autopilot
+carried it through: PX4 SIH, docs/vehicle_response.md) is sent straight back in, its scan
+ignored: seen from outside, the wall it crossed would push it further out.
+
 No I/O and no clock here: arrays in, arrays out.
 """
 
@@ -23,11 +28,35 @@ from .scenario import Mission
 OBSTACLE_GROUPS = 8  # nearest obstacle point per 45° arc of each scan, as the law's
 
 
+def outline_nearest(
+    positions: np.ndarray, outline: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest point (M, 2) of the closed polygon ``outline`` (E, 2) to each position, its
+    distance (M,), and whether the position lies inside (M,) (even-odd rule)."""
+    a = outline
+    b = np.roll(outline, -1, axis=0)
+    edge = b - a  # (E, 2)
+    rel = positions[:, None, :] - a[None, :, :]  # (M, E, 2)
+    length2 = np.maximum(np.einsum("ij,ij->i", edge, edge), 1e-12)
+    t = np.clip(np.einsum("mej,ej->me", rel, edge) / length2, 0.0, 1.0)
+    foot = a[None] + t[..., None] * edge[None]
+    gap = np.hypot(*(positions[:, None, :] - foot).transpose(2, 0, 1))
+    nearest = np.argmin(gap, axis=1)
+    rows = np.arange(len(positions))
+    x, y = positions[:, 0:1], positions[:, 1:2]
+    crosses = (a[None, :, 1] > y) != (b[None, :, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[None, :, 0] + (y - a[None, :, 1]) * edge[None, :, 0] / edge[None, :, 1]
+    inside = (crosses & (x < x_cross)).sum(axis=1) % 2 == 1
+    return foot[rows, nearest], gap[rows, nearest], inside
+
+
 class SetpointSafety:
     """Obstacle points of the latest scan of each UAV, and the filter over them."""
 
     def __init__(self, mission: Mission, uavs: int, hold_s: float, lag_s: float = 0.0) -> None:
         self.braking = mission.law.braking
+        self.outline = np.asarray(mission.area, dtype=float)
         self.v_max = mission.vehicle.v_max_m_s
         self.max_range_m = mission.sensor.max_range_m
         self.stale_s = hold_s
@@ -64,9 +93,21 @@ class SetpointSafety:
         positions = np.ascontiguousarray(positions, dtype=float)
         steered = np.asarray(steered, dtype=bool)
         points, valid, hold = self.points[uavs], self.valid[uavs], self.hold_s[uavs]
+        wall, gap, inside = outline_nearest(positions, self.outline)
+        outside = ~inside & steered
+        points = np.concatenate([points, wall[:, None, :]], axis=1)
+        valid = np.concatenate([valid & ~outside[:, None], inside[:, None]], axis=1)
         desired = law.push_out_of_margin(
             positions, np.asarray(desired, dtype=float), steered, points, valid, self.braking, hold
         )
+        if outside.any():  # straight back in: at the margin's opening speed, at most v_max
+            p = self.braking.gain_per_s
+            speed = (self.braking.obstacle_clearance_m + gap[outside]) * p
+            speed = np.minimum(speed / (1.0 + p * hold[outside]), self.v_max)
+            back = wall[outside] - positions[outside]
+            back /= np.maximum(np.hypot(back[:, 0], back[:, 1]), 1e-9)[:, None]
+            desired = desired.copy()
+            desired[outside] = back * speed[:, None]
         return law.braking_filter(
             positions,
             np.ascontiguousarray(desired),

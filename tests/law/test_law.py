@@ -613,3 +613,37 @@ def test_a_uav_that_crept_inside_the_clearance_is_pushed_back_out():
     )
     assert v[0, 0] == pytest.approx(-out, abs=1e-6)
     assert v[1, 0] == -1.0
+
+
+def test_the_floor_outline_is_a_wall_and_a_uav_outside_it_is_sent_back_in():
+    """PX4 SIH, a second late, carried a UAV through the east wall of `small`; from outside,
+    its lidar saw that wall behind it and the push-out sent it on east, out of the building."""
+    from gcs.safety import SetpointSafety, outline_nearest
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")  # the 20 m square
+    b = mission.law.braking
+    hold = 1.25
+    safety = SetpointSafety(mission, 3, hold)
+    sectors = mission.sensor.sectors
+    ranges = np.full((3, sectors), mission.sensor.max_range_m)
+    ranges[1, 3 * sectors // 4] = 0.3  # UAV 1, outside: the wall it crossed, 0.3 m west
+    positions = np.array([[19.0, 10.0], [20.3, 3.0], [10.0, 10.0]])
+    safety.observe(np.arange(3), positions, ranges)
+
+    foot, gap, inside = outline_nearest(positions, np.asarray(mission.area, float))
+    assert inside.tolist() == [True, False, True]
+    assert gap == pytest.approx([1.0, 0.3, 10.0])
+    assert foot[1] == pytest.approx([20.0, 3.0])
+
+    east = np.array([[1.0, 0.0]] * 3)
+    v = safety.filter(np.arange(3), positions, east, np.ones(3, bool))
+    # No scan sees the east wall from UAV 0: the outline alone caps its closing speed there.
+    cap = law.held_braking_curve(
+        np.array([1.0 - b.obstacle_clearance_m]), b.accel_m_s2, b.gain_per_s, np.array([hold])
+    )[0]
+    assert v[0, 0] == pytest.approx(min(1.0, cap), abs=1e-6) and v[0, 0] < 1.0
+    # UAV 1 goes back west whatever it was told, faster than the margin's opening speed.
+    assert v[1, 0] < -(b.obstacle_clearance_m * b.gain_per_s / (1 + b.gain_per_s * hold)) + 1e-9
+    assert v[1, 1] == pytest.approx(0.0, abs=1e-9)
+    assert v[2] == pytest.approx([1.0, 0.0])  # far from every wall: unchanged

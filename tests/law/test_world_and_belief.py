@@ -479,6 +479,29 @@ def test_frontier_is_where_an_unknown_boundary_can_be_scanned_up_close():
     assert not belief.frontier(traversable).any()
 
 
+def test_a_small_pocket_of_unknown_enclosed_by_known_cells_draws_no_explorer():
+    """Coarse proximity sectors left one unknown cell inside the pillar of `small`; five
+    explorers circled it to the time limit. A pocket of at most 1 m² enclosed by known cells
+    hides nothing: no frontier. A larger one, or one open to the outside, still draws."""
+    from gcs.belief import ENCLOSED_POCKET_M2
+
+    _, mission = load_scenario("small")
+    belief = BeliefMap(mission.grid, mission.area, 32, mission.sensor.max_range_m, 72)
+    belief.free[:] = belief.inside  # everything known free ...
+    centre = belief.cells_of(np.array([[12.25, 11.75]]))[0]
+    belief.free[centre[0], centre[1]] = False  # ... but one 0.25 m² cell in the pillar
+    traversable = belief.known_free & ~belief.occupied
+    assert belief.unknown.sum() == 1 and ENCLOSED_POCKET_M2 >= 0.25
+    assert not belief.frontier(traversable).any()
+
+    r, c = belief.cells_of(np.array([[5.25, 5.25]]))[0]
+    belief.free[r - 1 : r + 2, c - 1 : c + 2] = False  # 9 cells, 2.25 m²: still explored
+    frontier = belief.frontier(traversable)
+    assert frontier.any()
+    near = belief.cell_centres(np.argwhere(frontier))
+    assert np.hypot(*(near - [5.25, 5.25]).T).max() < 3.0  # only around the large pocket
+
+
 def test_scans_at_or_beyond_the_grid_edge_mark_only_what_lies_inside():
     """A vehicle that drifted or was pushed off the floor still reports scans: their
     'scanned close' stencil is cut at the edges, never raised past or wrapped around.
