@@ -154,11 +154,12 @@ class Slot:
         t = self.vehicle.telemetry if self.vehicle is not None else None
         if t is None or t.position_ned is None:
             return False
-        n, e, d = t.position_ned
+        n, e, _ = t.position_ned
         vn, ve, vd = t.velocity_ned
         lead = min(max(time.monotonic() - t.position_time, 0.0) * speedup, MAX_LEAD_S)
         x0, y0 = self.entry.origin
-        self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, -d])
+        # Height above the ground it last stood on: an estimator's ground is not its origin.
+        self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, t.altitude])
         self.velocity = np.array([ve, vn, -vd])
         return True
 
