@@ -1,0 +1,338 @@
+"""The base-station network solved live from the UWB console's inter-station ranges (sans-IO).
+
+Frames in, solutions out: no port, clock or thread here (``gcs.network_service`` is the edge
+that runs a solve off the asyncio loop). Times are the UWB module's (``NodeFrame.time_s``).
+
+What is collected
+-----------------
+Every frame reported by a registered base station's node (NodeFrame2 on NLink) lists its
+ranges to its neighbours; each range to another registered station is one sample of the pair
+(i, j), whichever of the two reported it. Per pair only the newest ``RING_SAMPLES`` samples
+are kept, in a fixed-size ring with their NLOS hints (rx − fp > 6 dB): memory is
+O(pairs · RING_SAMPLES), whatever the run's length. Both modules sit at the same height on the
+floor, so a range between them is already a floor range (no Δz correction).
+
+When it is solved
+-----------------
+A solve is due (:meth:`LiveNetwork.due`) when there is a free station and a sample not yet
+seen by a solve, and either a station registered since the last solve or ``SOLVE_PERIOD_S``
+of module time have passed. :meth:`LiveNetwork.request` snapshots the rings into a
+:class:`SolveRequest` (copies: the collector goes on filling while a worker solves it);
+:func:`solve` is pure and may run on any thread; :meth:`LiveNetwork.accept` takes its answer.
+
+The problem handed to ``solve_network`` (module docstring of ``gcs.positioning.network``):
+
+    pairs     summarise_ranges over every ring sample (trimmed mean d_ij, σ_ij = σ̃/√n_ij)
+    fixed     the three start-box stations, at their registered (surveyed) positions
+    priors    x̄_k = station k's reported landing position, P_k = σ_p² I,
+              σ_p = ``LANDING_PRIOR_SIGMA_M`` (until a drift model sets it per station)
+    initial   the previous solution (a new station's row NaN: it starts from its prior)
+
+What the tracker uses
+---------------------
+:meth:`LiveNetwork.anchor_position`: a station's solved position once a converged solve gives
+it a finite σ, else its registered one. Fixed stations keep their surveyed position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs.positioning.network import NetworkSolution, solve_network, summarise_ranges
+from uwb_driver.frame import NLOS_RSSI_GAP_DB, NodeFrame
+
+RING_SAMPLES = 64  # newest samples kept per pair: ~6 s at 5 Hz from both ends
+SOLVE_PERIOD_S = 5.0  # module s between periodic re-solves while ranges accumulate
+LANDING_PRIOR_SIGMA_M = 0.3  # σ of a landing position's prior (odometry drift, per axis)
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """One solve's inputs, copied out of the collector (safe to hand to another thread)."""
+
+    time_s: float  # module time of the newest frame
+    nodes: np.ndarray  # (K,) UWB node of each station, registration order
+    registered: np.ndarray  # (K, 2) registered positions, m
+    fixed: np.ndarray  # (K,) bool
+    prior_sigma_m: np.ndarray  # (K,) inf on fixed stations
+    initial: np.ndarray | None  # (K, 2) warm start, NaN rows for new stations
+    i: np.ndarray  # (S,) station index of each sample
+    j: np.ndarray
+    ranges_m: np.ndarray
+    nlos_hint: np.ndarray
+    sigma_m: float  # LOS σ of one range
+
+
+@dataclass(frozen=True)
+class LiveSolution:
+    """A solve's answer per station, and what it used."""
+
+    time_s: float
+    nodes: np.ndarray  # (K,)
+    registered: np.ndarray  # (K, 2)
+    fixed: np.ndarray  # (K,)
+    positions: np.ndarray  # (K, 2)
+    covariance: np.ndarray  # (K, 2, 2), zero on fixed stations
+    converged: bool
+    pairs: int
+    samples: int
+    links_used: int
+    links_rejected: int
+    residual_rms_m: float  # over the pairs in the final fit
+    iterations: int
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        """(K,) √tr Cov: each station's RMS position error if the model holds."""
+        return np.sqrt(np.trace(self.covariance, axis1=1, axis2=2))
+
+    @property
+    def usable(self) -> np.ndarray:
+        """(K,) free stations the tracker may move to: a converged solve, a finite σ."""
+        return ~self.fixed & np.isfinite(self.sigma_m) & self.converged
+
+    def event(self) -> dict[str, object]:
+        """What events.jsonl records of it."""
+        return {
+            "module_time_s": round(self.time_s, 3),
+            "stations": len(self.nodes),
+            "free": int((~self.fixed).sum()),
+            "pairs": self.pairs,
+            "samples": self.samples,
+            "links_used": self.links_used,
+            "links_rejected": self.links_rejected,
+            "residual_rms_m": _round(self.residual_rms_m, 4),
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "max_sigma_m": _round(float(self.sigma_m.max()), 4) if len(self.nodes) else None,
+            "max_shift_m": _round(
+                float(np.linalg.norm(self.positions - self.registered, axis=1).max()), 4
+            )
+            if len(self.nodes)
+            else None,
+        }
+
+
+def _round(value: float, digits: int) -> float | None:
+    return round(value, digits) if math.isfinite(value) else None
+
+
+def solve(request: SolveRequest) -> LiveSolution:
+    """Summarise the samples per pair and solve the network (pure; any thread)."""
+    pairs = summarise_ranges(
+        request.i, request.j, request.ranges_m, request.nlos_hint, request.sigma_m
+    )
+    result: NetworkSolution = solve_network(
+        pairs, request.registered, request.fixed, request.prior_sigma_m, initial=request.initial
+    )
+    resid = result.residuals_m[result.used]
+    return LiveSolution(
+        time_s=request.time_s,
+        nodes=request.nodes.copy(),
+        registered=request.registered.copy(),
+        fixed=request.fixed.copy(),
+        # a fixed station is its survey: the solve's row for it is the prior anyway
+        positions=np.where(request.fixed[:, None], request.registered, result.positions),
+        covariance=result.covariance,
+        converged=bool(result.converged),
+        pairs=len(pairs),
+        samples=int(request.ranges_m.size),
+        links_used=int(result.used.sum()),
+        links_rejected=int(result.rejected.sum()),
+        residual_rms_m=float(np.sqrt(np.mean(resid**2))) if resid.size else math.nan,
+        iterations=int(result.iterations),
+    )
+
+
+class StationRanges:
+    """Inter-station range samples, a fixed-size ring per pair (sans-IO)."""
+
+    def __init__(self, ring: int = RING_SAMPLES) -> None:
+        self.ring = ring
+        self.index: dict[int, int] = {}  # UWB node -> station index (registration order)
+        self.pair_row: dict[tuple[int, int], int] = {}  # (i < j) -> ring row
+        self._pairs = np.zeros((0, 2), dtype=np.intp)
+        self._range = np.full((0, ring), np.nan)
+        self._nlos = np.zeros((0, ring), dtype=bool)
+        self._next = np.zeros(0, dtype=np.intp)  # ring slot the next sample overwrites
+        self.samples = 0  # every sample taken
+        self.frames = 0  # frames from registered stations
+
+    def add_station(self, node: int) -> int:
+        """Station index of ``node`` (registered now if new)."""
+        return self.index.setdefault(int(node), len(self.index))
+
+    def _row(self, a: int, b: int) -> int:
+        key = (a, b) if a < b else (b, a)
+        row = self.pair_row.get(key)
+        if row is None:
+            row = self.pair_row[key] = len(self.pair_row)
+            if row >= len(self._next):  # grow by doubling: amortised O(1) per new pair
+                cap = max(16, 2 * len(self._next))
+                self._pairs = np.resize(self._pairs, (cap, 2))
+                self._range = np.vstack(
+                    [self._range, np.full((cap - len(self._range), self.ring), np.nan)]
+                )
+                self._nlos = np.vstack(
+                    [self._nlos, np.zeros((cap - len(self._nlos), self.ring), dtype=bool)]
+                )
+                self._next = np.concatenate(
+                    [self._next, np.zeros(cap - len(self._next), dtype=np.intp)]
+                )
+            self._pairs[row] = key
+        return row
+
+    def on_frame(self, frame: NodeFrame) -> int:
+        """Take the frame's ranges between registered stations; returns how many."""
+        a = self.index.get(frame.id)
+        if a is None:
+            return 0
+        self.frames += 1
+        taken = 0
+        for node in frame.nodes:
+            b = self.index.get(node.id)
+            if b is None or b == a or not math.isfinite(node.dis_m):
+                continue
+            row = self._row(a, b)
+            slot = self._next[row]
+            self._range[row, slot] = node.dis_m
+            self._nlos[row, slot] = node.rx_rssi_dbm - node.fp_rssi_dbm > NLOS_RSSI_GAP_DB
+            self._next[row] = (slot + 1) % self.ring
+            taken += 1
+        self.samples += taken
+        return taken
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(i, j, range, nlos hint) of every sample in the rings: copies, (S,) each."""
+        n = len(self.pair_row)
+        ranges = self._range[:n]
+        filled = np.isfinite(ranges)
+        rows, _ = np.nonzero(filled)
+        pairs = self._pairs[:n][rows]
+        return pairs[:, 0].copy(), pairs[:, 1].copy(), ranges[filled], self._nlos[:n][filled]
+
+    @property
+    def pairs(self) -> int:
+        return len(self.pair_row)
+
+
+class LiveNetwork:
+    """The collector, the solve schedule and the latest accepted solution (sans-IO)."""
+
+    def __init__(
+        self,
+        sigma_m: float,
+        *,
+        prior_sigma_m: float = LANDING_PRIOR_SIGMA_M,
+        period_s: float = SOLVE_PERIOD_S,
+        ring: int = RING_SAMPLES,
+    ) -> None:
+        self.sigma_m = sigma_m
+        self.prior_sigma_m = prior_sigma_m
+        self.period_s = period_s
+        self.ranges = StationRanges(ring)
+        self.registered: list[np.ndarray] = []  # by station index
+        self.fixed: list[bool] = []
+        self.solution: LiveSolution | None = None
+        self.solves = 0
+        self.time_s = -math.inf  # newest frame's module time
+        self._requested_at = -math.inf
+        self._requested_samples = 0
+        self._registered_since = False  # a station registered since the last request
+
+    def add_station(self, node: int, position: np.ndarray, fixed: bool) -> bool:
+        """A station registered at ``position`` (x, y) m; ``fixed`` for a start-box one.
+        Returns False if the node was registered already (nothing changes)."""
+        if int(node) in self.ranges.index:
+            return False
+        self.ranges.add_station(node)
+        self.registered.append(np.asarray(position, dtype=float)[:2].copy())
+        self.fixed.append(bool(fixed))
+        self._registered_since = True
+        return True
+
+    def on_frame(self, frame: NodeFrame) -> int:
+        if math.isfinite(frame.time_s):
+            self.time_s = max(self.time_s, frame.time_s)
+        return self.ranges.on_frame(frame)
+
+    @property
+    def stations(self) -> int:
+        return len(self.registered)
+
+    def fresh(self) -> bool:
+        """There is a free station and a sample no solve has seen yet."""
+        return not all(self.fixed) and self.ranges.samples != self._requested_samples
+
+    def due(self) -> bool:
+        """A solve would tell something new, and it is time (see the module docstring)."""
+        return self.fresh() and (
+            self._registered_since or self.time_s - self._requested_at >= self.period_s
+        )
+
+    def request(self) -> SolveRequest:
+        """Snapshot the solve's inputs now (and restart the schedule)."""
+        self._requested_at = self.time_s
+        self._requested_samples = self.ranges.samples
+        self._registered_since = False
+        k = self.stations
+        fixed = np.array(self.fixed, dtype=bool)
+        registered = np.array(self.registered).reshape(k, 2)
+        initial = None
+        if self.solution is not None:
+            initial = np.full((k, 2), np.nan)
+            done = len(self.solution.nodes)
+            initial[:done] = self.solution.positions
+        i, j, d, hint = self.ranges.arrays()
+        return SolveRequest(
+            time_s=self.time_s,
+            nodes=np.array(list(self.ranges.index), dtype=np.int64),
+            registered=registered,
+            fixed=fixed,
+            prior_sigma_m=np.where(fixed, np.inf, self.prior_sigma_m),
+            initial=initial,
+            i=i,
+            j=j,
+            ranges_m=d,
+            nlos_hint=hint,
+            sigma_m=self.sigma_m,
+        )
+
+    def accept(self, solution: LiveSolution) -> list[int]:
+        """Keep ``solution``; returns the nodes whose anchor position it changes."""
+        old = self.solution
+        self.solution = solution
+        self.solves += 1
+        changed = []
+        for k, node in enumerate(solution.nodes.tolist()):
+            before = None if old is None or k >= len(old.nodes) else old.usable[k]
+            if solution.usable[k] or before:
+                changed.append(int(node))
+        return changed
+
+    def anchor_position(self, node: int) -> np.ndarray:
+        """Where the tag tracker puts station ``node``: solved if usable, else registered."""
+        k = self.ranges.index[int(node)]
+        s = self.solution
+        if s is not None and k < len(s.nodes) and s.usable[k]:
+            return s.positions[k].copy()
+        return self.registered[k].copy()
+
+    def station(self, node: int) -> dict[str, object] | None:
+        """Station ``node``'s solved position, 2×2 covariance (xx, xy, yy) m² and σ m, or
+        None before a solve that includes it."""
+        k = self.ranges.index.get(int(node))
+        s = self.solution
+        if k is None or s is None or k >= len(s.nodes):
+            return None
+        c = s.covariance[k]
+        return {
+            "position": s.positions[k],
+            "cov": (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])),
+            "sigma_m": float(s.sigma_m[k]),
+            "fixed": bool(s.fixed[k]),
+            "used": bool(s.usable[k]),
+        }
