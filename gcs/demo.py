@@ -87,6 +87,29 @@ def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
         proc.wait()
 
 
+def _network_truth(summary_path: Path, summary: dict, stats_path: Path) -> None:
+    """Score the final network solve against the simulator's true station positions (its
+    stats file: evaluation only, the live GCS never saw them) into summary.json's
+    ``network.truth``, and print it."""
+    from .rundir import network_errors, write_json
+
+    network = summary.get("network")
+    if not network or not stats_path.exists():
+        return
+    stats = json.loads(stats_path.read_text())
+    truth = {v["sysid"]: tuple(v["position"]) for v in stats.get("vehicles", [])}
+    network["truth"] = network_errors(network, truth)
+    write_json(summary_path, summary)
+    scored = network["truth"]
+    if scored is not None:
+        print(
+            f"gcs demo: network solve of {scored['stations']} free stations: RMSE "
+            f"{scored['solved_rmse_m']} m against the truth (registered positions "
+            f"{scored['registered_rmse_m']} m, predicted σ {scored['predicted_rmse_m']} m)",
+            flush=True,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
@@ -152,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
     summary = run_dir / "summary.json"
     if summary.exists():
         data = json.loads(summary.read_text())
+        _network_truth(summary, data, out / "sim_stats.json")
         tags = data.get("tags") or {}
         for tag, err in tags.items():
             for label, e in (("deployed", err["deployed"]), ("whole run", err)):

@@ -15,7 +15,9 @@
    velocities, which go out as setpoints with an altitude-hold term, and landings;
 6. a landing is MAV_CMD_NAV_LAND, confirmed by the vehicle disarmed on the ground; the engine
    then registers it at its measured position, and the positioning service takes it as an
-   anchor;
+   anchor; the stations' inter-station UWB ranges re-solve the network
+   (``gcs.network_service``, in a worker thread), and the tag tracker's anchors move to the
+   solved positions;
 7. once the cover objective is met the engine sends the spares home and lands them; the
    mission keeps positioning tags until stopped (or ends, with ``exit_when_deployed``).
 
@@ -69,7 +71,9 @@ from . import layers, preflight, rundir
 from .deployment import AIRBORNE, FLYING, Phase
 from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
 from .fleet import FleetFile, UwbEntry, VehicleEntry
+from .network_service import NetworkService
 from .operator import ControlChannel
+from .positioning.live_network import LiveNetwork, LiveSolution
 from .response import ResponseIdentifier
 from .safety import SetpointSafety
 from .scans import engine_scan, resample_scan
@@ -88,6 +92,7 @@ LAND_ATTEMPTS = 3  # NAV_LAND transactions (each already retried by the bridge)
 HEALTH_PERIOD_S = 5.0  # loop lag and setpoint rate go to events.jsonl this often
 IDLE_GRACE_S = 5.0  # no UAV left to fly and no cover yet for this long: the objective failed
 PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
+FINAL_SOLVE_S = 30.0  # wall s the shutdown waits for the network's final solve
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
 STEERED = set(FLYING)
@@ -235,6 +240,9 @@ class Supervisor:
             tag_height_m=uwb.tag_height_m,
             anchor_height_m=uwb.anchor_height_m,
             sigma_m=uwb.range_sigma_m,
+        )
+        self.network = NetworkService(
+            LiveNetwork(uwb.range_sigma_m), self._on_network_solution, self._on_network_error
         )
         self.uwb: UwbFeed | None = None
         self.output: TickOutput | None = None
@@ -495,6 +503,7 @@ class Supervisor:
 
         def on_frame(frame) -> None:
             t = self.clock.now()
+            self.network.on_frame(frame)
             for estimate in self.positioning.on_frame(frame):
                 self.run_dir.tag({"t": round(t, 3), **estimate.as_dict()})
 
@@ -1060,7 +1069,11 @@ class Supervisor:
             )  # fmt: skip
         if previous is None or len(previous.stations) != len(out.stations):
             for uav, position in out.stations:
-                self.positioning.set_anchor(self.uavs[uav].entry.uwb_node, position)
+                slot = self.uavs[uav]
+                node = slot.entry.uwb_node
+                # The start box's three are surveyed: the network's fixed frame.
+                self.network.add_station(node, position, slot.first_three)
+                self.positioning.set_anchor(node, self.network.network.anchor_position(node))
             self.run_dir.write_json("base_stations.json", self._stations_doc(out))
         for uav in out.land:
             slot = self.uavs[uav]
@@ -1071,15 +1084,60 @@ class Supervisor:
         self._shape_setpoints()
 
     def _stations_doc(self, out: TickOutput) -> list[dict[str, Any]]:
-        return [
-            {
+        """Each station's registered position and, once a solve includes it, its solved
+        position, covariance (xx, xy, yy) m² and σ = √tr m."""
+        docs = []
+        for k, (uav, position) in enumerate(out.stations):
+            node = self.uavs[uav].entry.uwb_node
+            doc = {
                 "order": k,
                 "sysid": self.uavs[uav].sysid,
-                "uwb_node": self.uavs[uav].entry.uwb_node,
+                "uwb_node": node,
                 "position": [round(position[0], 3), round(position[1], 3)],
             }
-            for k, (uav, position) in enumerate(out.stations)
-        ]
+            solved = self.network.network.station(node)
+            if solved is not None:
+                doc |= {
+                    "solved": [round(float(c), 3) for c in solved["position"]],
+                    "cov": [round(c, 6) for c in solved["cov"]],
+                    "sigma_m": round(solved["sigma_m"], 4),
+                    "fixed": solved["fixed"],
+                    "anchor_moved": solved["used"],
+                }
+            docs.append(doc)
+        return docs
+
+    # ----- the network solve (gcs.network_service) -------------------------------------------
+    def _on_network_solution(self, solution: LiveSolution, seconds: float) -> None:
+        """A solve is back (loop thread): move the tracker's anchors, log it."""
+        net = self.network.network
+        for node in solution.nodes.tolist():
+            self.positioning.set_anchor(node, net.anchor_position(node))
+        detail = solution.event()
+        self.log_event("gcs", "network_solve", None, solve_s=round(seconds, 4), **detail)
+        log.info(
+            "network solve: %d stations, %d/%d links, residual RMS %s m, %.3f s",
+            detail["stations"], detail["links_used"], detail["pairs"], detail["residual_rms_m"],
+            seconds,
+        )  # fmt: skip
+
+    def _on_network_error(self, exc: BaseException) -> None:
+        self.log_event("gcs", "network_solve_failed", None, error=repr(exc))
+
+    def _network_doc(self) -> dict[str, Any]:
+        """summary.json's ``network``: the final solve, per station registered vs solved."""
+        net = self.network.network
+        final = net.solution
+        return {
+            "solves": net.solves,
+            "failures": self.network.failures,
+            "solve_ms": _percentiles(self.network.solve_times_s),
+            "prior_sigma_m": net.prior_sigma_m,
+            "frames": net.ranges.frames,
+            "samples": net.ranges.samples,
+            "final": final.event() if final is not None else None,
+            "stations": self._stations_doc(self.output) if self.output is not None else [],
+        }
 
     def _record(self, t: float) -> None:
         pos = np.array([s.position for s in self.uavs], dtype=np.float32)
@@ -1258,6 +1316,7 @@ class Supervisor:
             results = await self.net.land_all(self.clock.wall(self.fleet.timeouts.shutdown_s))
             self.log_event("gcs", "land_all", None, results={str(k): v for k, v in results.items()})
             await self._disarm_grounded()
+        await self.network.finish(FINAL_SOLVE_S)
         summary = self._summary(exit_code, reason, results)
         if exit_code == 0 and summary["collisions"]:
             # A deployment that touched a wall or another UAV is no success, cover or not.
@@ -1285,6 +1344,7 @@ class Supervisor:
         layers.write(self.run_dir.path / "belief.npz", self.beliefs)
         if self.uwb is not None:
             self.uwb.close()
+        self.network.close()
         if self.net is not None:
             await self.net.close()
         if self.engine is not None:
@@ -1412,6 +1472,7 @@ class Supervisor:
                 "ranges_applied": self.positioning.ranges_used,
                 "tracker_restarts": self.positioning.restarts,
             },
+            "network": self._network_doc(),
             "uwb": self.uwb.stats if self.uwb is not None else None,
             "links": self.net.stats() if self.net is not None else None,
         }

@@ -13,9 +13,11 @@
 ``belief.npz``         the GCS's belief map once a mission second (``gcs.layers``): ``t`` (K,)
                        engine s, ``codes`` (K, ny, nx) into ``code_names``, ``cover`` (K,),
                        ``sites`` (K,) JSON [[x, y, status, uav], ...]
-``base_stations.json`` registered base stations in landing order
+``base_stations.json`` registered base stations in landing order, with the network solve's
+                       position, covariance and σ of each (``solved``, ``cov``, ``sigma_m``)
 ``summary.json``       the same keys as ``gcs simulate`` plus commands_sent, commands_failed,
-                       late_ticks_fraction, and what happened to each vehicle
+                       late_ticks_fraction, what happened to each vehicle, and ``network``:
+                       the final network solve (``gcs.network_service``)
 =====================  ==========================================================================
 
 Evaluation (``summarise``) scores the recorded run against the scenario's ground truth, as
@@ -71,6 +73,14 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def write_json(path: Path, data: Any) -> Path:
+    """Strict JSON, atomically (a reader never sees half a file)."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(_clean(data), indent=2, default=_default) + "\n")
+    tmp.replace(path)
+    return path
+
+
 def default_run_dir(parent: Path) -> Path:
     """``parent/run-YYYYmmdd-HHMMSS`` (with a suffix if that exists already)."""
     stamp = time.strftime("run-%Y%m%d-%H%M%S")
@@ -105,11 +115,7 @@ class RunDir:
         self._tags.write(dumps(_clean(record)) + "\n")
 
     def write_json(self, name: str, data: Any) -> Path:
-        path = self.path / name
-        tmp = path.with_name(f".{name}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(_clean(data), indent=2, default=_default) + "\n")
-        tmp.replace(path)
-        return path
+        return write_json(self.path / name, data)
 
     def write_trajectory(
         self,
@@ -243,3 +249,49 @@ def tag_errors(
         after = e[t >= deployed_at] if deployed_at is not None else e[:0]
         out[str(tag)] = {**figures(e), "deployed": figures(after)}
     return out
+
+
+def network_errors(
+    network: dict[str, Any], truth: dict[int, tuple[float, float]]
+) -> dict[str, Any] | None:
+    """The final network solve (summary.json's ``network``) against the stations' true
+    positions by sysid (the simulator's stats: evaluation only, never the live GCS).
+
+    Over the free stations with a solve: RMSE of the solved and of the registered positions,
+    and the mean NEES e^T C^-1 e of the solved ones (2 when the covariance is consistent).
+    """
+    rows = []
+    for st in network.get("stations", []):
+        where = truth.get(st["sysid"])
+        if where is None or st.get("solved") is None or st.get("fixed") or not st["sigma_m"]:
+            continue
+        true = np.asarray(where[:2], dtype=float)
+        e_solved = np.asarray(st["solved"]) - true
+        e_registered = np.asarray(st["position"]) - true
+        xx, xy, yy = st["cov"]
+        cov = np.array([[xx, xy], [xy, yy]])
+        nees = (
+            float(e_solved @ np.linalg.solve(cov, e_solved)) if np.linalg.det(cov) > 0 else math.nan
+        )
+        rows.append(
+            {
+                "sysid": st["sysid"],
+                "solved_error_m": round(float(np.hypot(*e_solved)), 4),
+                "registered_error_m": round(float(np.hypot(*e_registered)), 4),
+                "sigma_m": st["sigma_m"],
+                "nees": round(nees, 3) if math.isfinite(nees) else None,
+            }
+        )
+    if not rows:
+        return None
+    solved = np.array([r["solved_error_m"] for r in rows])
+    registered = np.array([r["registered_error_m"] for r in rows])
+    nees = np.array([r["nees"] for r in rows if r["nees"] is not None])
+    return {
+        "stations": len(rows),
+        "solved_rmse_m": round(float(np.sqrt(np.mean(solved**2))), 4),
+        "registered_rmse_m": round(float(np.sqrt(np.mean(registered**2))), 4),
+        "predicted_rmse_m": round(float(np.sqrt(np.mean([r["sigma_m"] ** 2 for r in rows]))), 4),
+        "mean_nees": round(float(nees.mean()), 3) if nees.size else None,
+        "per_station": rows,
+    }

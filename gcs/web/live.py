@@ -2,8 +2,9 @@
 
 Like :class:`gcs.live.LiveView`, :class:`LiveSource` only reads: the slots (state, position,
 heading, heartbeat age, link quality), the engine's last answer (phases, stations, cover) and
-belief snapshots (``gcs.layers``), the tag estimates, and ``events.jsonl`` from the run
-directory, tailed from where it last stopped.
+belief snapshots (``gcs.layers``), the network solve's station positions and covariances
+(``gcs.network_service``), the tag estimates, and ``events.jsonl`` from the run directory,
+tailed from where it last stopped.
 """
 
 from __future__ import annotations
@@ -171,10 +172,7 @@ class LiveSource:
             )
         stations = []
         if out is not None:
-            stations = [
-                {"sysid": sup.uavs[uav].sysid, "x": _r(p[0]), "y": _r(p[1])}
-                for uav, p in out.stations
-            ]
+            stations = [self._station(sup.uavs[uav], p) for uav, p in out.stations]
         tags = []
         for tag, e in sorted(sup.positioning.estimates.items()):
             seen = self.tag_seen.get(tag)
@@ -196,6 +194,22 @@ class LiveSource:
             "stations": stations,
             "tags": tags,
         }
+
+    def _station(self, slot: Any, position: Any) -> dict[str, Any]:
+        """A station where it registered and, once the network solve has it, where the solve
+        puts it with its covariance (xx, xy, yy) m² and σ = √tr m: the page's ellipse."""
+        doc: dict[str, Any] = {"sysid": slot.sysid, "x": _r(position[0]), "y": _r(position[1])}
+        solved = self.sup.network.network.station(slot.entry.uwb_node)
+        if solved is not None:
+            sx, sy = solved["position"]
+            doc |= {
+                "sx": _r(sx, 3),
+                "sy": _r(sy, 3),
+                "cov": [_r(c, 6) for c in solved["cov"]],
+                "std": _r(solved["sigma_m"], 4),
+                "fixed": solved["fixed"],
+            }
+        return doc
 
     @staticmethod
     def _tag(e: Any, age: float) -> dict[str, Any]:

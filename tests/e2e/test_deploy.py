@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs import rundir
 from tests.e2e.helpers import Gcs, Sim, assert_all_landed
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -99,6 +100,24 @@ def test_deploy_small(flavor: str, loss: float, tmp_path: Path, simulate_keys: s
     stations = json.loads((run / "base_stations.json").read_text())
     assert len(stations) == summary["base_stations"]
     assert {s["sysid"] for s in stations} <= {v["sysid"] for v in sim.fleet["vehicles"]}
+    # The network solve ran off the loop, on the stations' own ranges, and its final answer is
+    # in the summary and base_stations.json, each flown station with a σ; against the
+    # simulator's truth (evaluation only) it is within a few σ.
+    solves = [e for e in events if e["event"] == "network_solve"]
+    assert solves and kinds["network_solve_failed"] == 0, kinds
+    assert all(e["converged"] and e["links_used"] > 0 and e["solve_s"] < 5.0 for e in solves)
+    network = summary["network"]
+    assert network["solves"] == len(solves) and network["final"] == {
+        k: v for k, v in solves[-1].items() if k in network["final"]
+    }
+    flown = [s for s in network["stations"] if not s["fixed"]]
+    assert len(flown) == summary["base_stations"] - 3
+    assert all(0 < s["sigma_m"] < 0.3 and len(s["cov"]) == 3 for s in flown)
+    assert [s.get("sigma_m") for s in stations] == [s["sigma_m"] for s in network["stations"]]
+    truth = {v["sysid"]: v["position"] for v in stats["vehicles"]}
+    scored = rundir.network_errors(network, truth)
+    assert scored["stations"] == len(flown), scored
+    assert scored["solved_rmse_m"] < max(3 * scored["predicted_rmse_m"], 0.05), scored
     tags = [json.loads(line) for line in (run / "tags.jsonl").read_text().splitlines()]
     assert tags and all(t["tag"] == 200 and math.isfinite(t["x"]) for t in tags)
     assert summary["tags"]["200"]["median_error_m"] < 2.0

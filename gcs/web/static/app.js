@@ -16,7 +16,7 @@
   // Exposed for the tests and for a curious operator's console.
   const ff = (window.ff = {
     static: null, frame: null, map: null, frames: 0, maps: 0,
-    drawn: { vehicles: 0, stations: 0, tags: 0, sites: 0 },
+    drawn: { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0 },
   });
   const trails = new Map(); // sysid → [[x, y], ...] (live: built from frames)
   const tracks = new Map(); // tag → [[x, y], ...]
@@ -242,7 +242,7 @@
     ctx.closePath();
     ctx.stroke();
     scaleBar();
-    const drawn = { vehicles: 0, stations: 0, tags: 0, sites: 0 };
+    const drawn = { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0 };
     if (f) {
       const at = new Map(f.vehicles.map((v) => [v.sysid, v]));
       // Relay edges: stations within relay range of each other.
@@ -279,6 +279,14 @@
         ctx.moveTo(px(b.x), py(b.y) - r); ctx.lineTo(px(b.x) + r, py(b.y) + r * 0.8); ctx.lineTo(px(b.x) - r, py(b.y) + r * 0.8);
         ctx.closePath(); ctx.fill(); ctx.stroke();
         drawn.stations += 1;
+        // The network solve: where it puts the station, with its 95 % ellipse; a line from
+        // the registered position when they differ. Start-box stations are fixed (no cov).
+        if (b.cov && !b.fixed && b.sx !== null && b.sx !== undefined) {
+          ctx.strokeStyle = "rgba(120,170,255,0.9)"; ctx.lineWidth = 1 * dpr;
+          ctx.beginPath(); ctx.moveTo(px(b.x), py(b.y)); ctx.lineTo(px(b.sx), py(b.sy)); ctx.stroke();
+          ellipse(b.sx, b.sy, b.cov, "#9cc0ff");
+          drawn.station_ellipses += 1;
+        }
       }
       for (const v of f.vehicles) {
         if (v.x === null || v.y === null || v.phase === "station") continue;
@@ -321,7 +329,7 @@
         }
         if (t.x === undefined || t.x === null) continue;
         const lost = t.state !== "located";
-        if (t.cov) ellipse(t.x, t.y, t.cov, lost);
+        if (t.cov) ellipse(t.x, t.y, t.cov, lost ? "#888" : "#ff3d8b");
         const x = px(t.x), y = py(t.y), r = 6 * dpr;
         ctx.fillStyle = lost ? "#777" : "#ff3d8b";
         ctx.beginPath(); ctx.moveTo(x, y - r); ctx.lineTo(x + r, y); ctx.lineTo(x, y + r); ctx.lineTo(x - r, y); ctx.closePath(); ctx.fill();
@@ -333,8 +341,8 @@
     ff.drawn = drawn;
   }
 
-  function ellipse(x, y, cov, lost) {
-    // The 95 % error ellipse of the tracker's covariance (χ²₂ = 5.99).
+  function ellipse(x, y, cov, colour) {
+    // The 95 % error ellipse of a covariance [xx, xy, yy] (χ²₂ = 5.99).
     const [a, b, c] = cov;
     const tr = (a + c) / 2, d = Math.sqrt(Math.max(((a - c) / 2) ** 2 + b * b, 0));
     const l1 = tr + d, l2 = Math.max(tr - d, 0);
@@ -344,7 +352,7 @@
     ctx.save();
     ctx.translate(px(x), py(y));
     ctx.rotate(-angle); // canvas y points down
-    ctx.strokeStyle = lost ? "#888" : "#ff3d8b";
+    ctx.strokeStyle = colour;
     ctx.lineWidth = 1.2 * dpr;
     ctx.beginPath();
     ctx.ellipse(0, 0, Math.max(k * Math.sqrt(l1) * s, 2), Math.max(k * Math.sqrt(l2) * s, 2), 0, 0, 2 * Math.PI);
