@@ -90,6 +90,82 @@ def _case(world, k_total: int, rng: np.random.Generator) -> dict[str, object]:
     }
 
 
+def _loop_lag_during(work) -> tuple[float, float]:
+    """p99 and max lateness (ms) of a 10 ms asyncio timer while ``work`` runs in a worker
+    thread, as gcs.network_service runs a solve: the GIL is shared, so it is not zero."""
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    async def main() -> list[float]:
+        loop = asyncio.get_running_loop()
+        with ThreadPoolExecutor(1) as pool:
+            job = loop.run_in_executor(pool, work)
+            late = []
+            while not job.done():
+                due = loop.time() + 0.01
+                await asyncio.sleep(0.01)
+                late.append(loop.time() - due)
+            await job
+        return late
+
+    late = 1e3 * np.array(asyncio.run(main()))
+    return float(np.percentile(late, 99)), float(late.max())
+
+
+def _live_case(world, k_total: int, rng: np.random.Generator) -> dict[str, object]:
+    """The live path of ``gcs run`` (``gcs.positioning.live_network``): full rings (64 samples a
+    pair, each sample reported by one end in a NodeFrame2-like frame), landing priors of
+    σ = 0.3 m. Timed: taking the frames in and the snapshot (both on the asyncio loop), and
+    the solve (summary + solve_network, in the worker)."""
+    from gcs.positioning.live_network import LANDING_PRIOR_SIGMA_M, RING_SAMPLES, LiveNetwork
+    from gcs.positioning.live_network import solve as live_solve
+    from uwb_driver.frame import NodeFrame, RangeNode, Role
+
+    stations = lattice_stations(world, SPACING_M[k_total])[:k_total]
+    model = UwbErrorModel(los_sigma_m=0.1, max_range_m=world.spec.uwb.max_range_m)
+    links = station_links(world, stations, model.max_range_m)
+    ranges = station_ranges(links, model, rng, RING_SAMPLES, MISCLASSIFIED)
+    p = len(links.i)
+    dis = ranges.ranges_m.reshape(RING_SAMPLES, p)
+    hint = ranges.nlos_hint.reshape(RING_SAMPLES, p)
+    frames = []
+    for r in range(RING_SAMPLES):  # sample r of a pair: reported by i when r is even, else j
+        reporter, other = (links.i, links.j) if r % 2 == 0 else (links.j, links.i)
+        order = np.argsort(reporter, kind="stable")
+        cut = np.searchsorted(reporter[order], np.arange(k_total + 1))
+        for k in range(k_total):
+            rows = order[cut[k] : cut[k + 1]]
+            nodes = tuple(
+                RangeNode(int(b) + 1, Role.ANCHOR, float(d), -80.0, -70.0 if h else -79.0)
+                for b, d, h in zip(other[rows], dis[r, rows], hint[r, rows], strict=True)
+            )
+            frames.append(NodeFrame("nlink", "nodeframe2", Role.ANCHOR, k + 1, nodes, 200 * r))
+    registered = stations + rng.normal(0.0, LANDING_PRIOR_SIGMA_M, stations.shape)
+    registered[:3] = stations[:3]
+    net = LiveNetwork(model.los_sigma_m)
+    for k in range(k_total):
+        net.add_station(k + 1, registered[k], fixed=k < 3)
+    start = time.perf_counter()
+    for frame in frames:
+        net.on_frame(frame)
+    t_frames = time.perf_counter() - start
+    t_request, request = _best(net.request)
+    t_solve, solution = _best(lambda: live_solve(request))
+    lag = _loop_lag_during(lambda: live_solve(request))
+    free = ~solution.fixed
+    err = np.linalg.norm(solution.positions - stations, axis=1)[free]
+    n = k_total
+    return {
+        f"{n} live: pairs / ring samples": f"{net.ranges.pairs} / {solution.samples}",
+        f"{n} live: frames in, per range (us)": 1e6 * t_frames / net.ranges.samples,
+        f"{n} live: snapshot on the loop (ms)": 1e3 * t_request,
+        f"{n} live: solve in the worker (ms)": 1e3 * t_solve,
+        f"{n} live: loop lag while it solves, p99 / max (ms)": f"{lag[0]:.1f} / {lag[1]:.1f}",
+        f"{n} live: station RMSE / predicted (m)": f"{np.sqrt(np.mean(err**2)):.4f} / "
+        f"{np.sqrt(np.mean(solution.sigma_m[free] ** 2)):.4f}",
+    }
+
+
 def run() -> dict[str, object]:
     data = np.random.default_rng(0).random(1_000_000)
     start = time.perf_counter()
@@ -103,4 +179,6 @@ def run() -> dict[str, object]:
     }
     for k_total in (80, 250):
         figures.update(_case(world, k_total, rng))
+    for k_total in (80, 250):
+        figures.update(_live_case(world, k_total, rng))
     return figures

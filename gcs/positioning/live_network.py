@@ -59,11 +59,17 @@ class SolveRequest:
     fixed: np.ndarray  # (K,) bool
     prior_sigma_m: np.ndarray  # (K,) inf on fixed stations
     initial: np.ndarray | None  # (K, 2) warm start, NaN rows for new stations
-    i: np.ndarray  # (S,) station index of each sample
-    j: np.ndarray
-    ranges_m: np.ndarray
-    nlos_hint: np.ndarray
+    pairs: np.ndarray  # (P, 2) station indices (i < j) of each ring
+    ring_m: np.ndarray  # (P, R) ring samples, m, NaN where not filled yet
+    ring_nlos: np.ndarray  # (P, R) their NLOS hints
     sigma_m: float  # LOS σ of one range
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(i, j, range, NLOS hint) of every filled ring slot, (S,) each."""
+        filled = np.isfinite(self.ring_m)
+        rows, _ = np.nonzero(filled)
+        ij = self.pairs[rows]
+        return ij[:, 0], ij[:, 1], self.ring_m[filled], self.ring_nlos[filled]
 
 
 @dataclass(frozen=True)
@@ -122,9 +128,8 @@ def _round(value: float, digits: int) -> float | None:
 
 def solve(request: SolveRequest) -> LiveSolution:
     """Summarise the samples per pair and solve the network (pure; any thread)."""
-    pairs = summarise_ranges(
-        request.i, request.j, request.ranges_m, request.nlos_hint, request.sigma_m
-    )
+    i, j, ranges_m, nlos_hint = request.samples()
+    pairs = summarise_ranges(i, j, ranges_m, nlos_hint, request.sigma_m)
     result: NetworkSolution = solve_network(
         pairs, request.registered, request.fixed, request.prior_sigma_m, initial=request.initial
     )
@@ -139,7 +144,7 @@ def solve(request: SolveRequest) -> LiveSolution:
         covariance=result.covariance,
         converged=bool(result.converged),
         pairs=len(pairs),
-        samples=int(request.ranges_m.size),
+        samples=int(ranges_m.size),
         links_used=int(result.used.sum()),
         links_rejected=int(result.rejected.sum()),
         residual_rms_m=float(np.sqrt(np.mean(resid**2))) if resid.size else math.nan,
@@ -205,14 +210,11 @@ class StationRanges:
         self.samples += taken
         return taken
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(i, j, range, nlos hint) of every sample in the rings: copies, (S,) each."""
+    def rings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pairs (P, 2), ranges (P, R), hints (P, R)): copies, a plain memcpy, since this
+        runs on the loop; flattening them is the worker's (``SolveRequest.samples``)."""
         n = len(self.pair_row)
-        ranges = self._range[:n]
-        filled = np.isfinite(ranges)
-        rows, _ = np.nonzero(filled)
-        pairs = self._pairs[:n][rows]
-        return pairs[:, 0].copy(), pairs[:, 1].copy(), ranges[filled], self._nlos[:n][filled]
+        return self._pairs[:n].copy(), self._range[:n].copy(), self._nlos[:n].copy()
 
     @property
     def pairs(self) -> int:
@@ -286,7 +288,7 @@ class LiveNetwork:
             initial = np.full((k, 2), np.nan)
             done = len(self.solution.nodes)
             initial[:done] = self.solution.positions
-        i, j, d, hint = self.ranges.arrays()
+        pairs, ring_m, ring_nlos = self.ranges.rings()
         return SolveRequest(
             time_s=self.time_s,
             nodes=np.array(list(self.ranges.index), dtype=np.int64),
@@ -294,10 +296,9 @@ class LiveNetwork:
             fixed=fixed,
             prior_sigma_m=np.where(fixed, np.inf, self.prior_sigma_m),
             initial=initial,
-            i=i,
-            j=j,
-            ranges_m=d,
-            nlos_hint=hint,
+            pairs=pairs,
+            ring_m=ring_m,
+            ring_nlos=ring_nlos,
             sigma_m=self.sigma_m,
         )
 

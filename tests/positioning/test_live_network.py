@@ -109,14 +109,12 @@ def test_rings_keep_memory_bounded_and_the_schedule(open_floor: World) -> None:
     assert pairs == len(truth) * (len(truth) - 1) // 2
     # 30 s at 5 Hz from both ends is 300 samples a pair; the rings hold the newest 64.
     assert net.ranges.samples >= 250 * pairs
-    i, j, d, _ = net.ranges.arrays()
+    i, j, d, _ = net.request().samples()
     assert len(d) == pairs * net.ranges.ring and (i < j).all()
     assert (np.unique(i * 100 + j, return_counts=True)[1] == net.ranges.ring).all()
     assert net.ranges._range.shape[0] < 2 * max(pairs, 16)
 
     # Due after a registration, then only with new samples and after the period.
-    assert net.due()
-    net.request()
     assert not net.due()
     decoder = NlinkDecoder()
     later = [f for s in range(10) for f in decoder.feed(engine.step(30.0 + 0.05 * s))]
@@ -183,4 +181,4 @@ def test_solve_runs_off_the_loop_and_one_at_a_time(open_floor: World) -> None:
     assert np.diff(ticks).max() < 0.3
     assert started[1] >= first_done  # one solve in flight at a time
     assert net.solution is answers[-1][1] and net.solves == len(answers)
-    assert net.solution.samples >= answers[0][1].samples  # the latest data won
+    assert net.solution.time_s > answers[0][1].time_s  # the latest data won
