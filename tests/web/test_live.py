@@ -12,6 +12,7 @@ import base64
 import concurrent.futures
 import itertools
 import json
+import math
 import re
 import subprocess
 import time
@@ -180,6 +181,19 @@ def test_live_page_follows_the_deployment(live_run: dict[str, Any]) -> None:
     assert any(
         int(s["stations"]) == counts[-1] and s["drawn"]["stations"] == counts[-1] for s in samples
     )
+
+    # The network solve's stations: once a solve includes a flown station, the state carries
+    # its solved position, covariance and σ, and the page draws its uncertainty ellipse.
+    solved = [
+        s for s in samples if any(b.get("cov") and not b["fixed"] for b in s["frame"]["stations"])
+    ]
+    if counts[-1] > 3:
+        assert solved, "no flown station with a network-solve covariance reached the page"
+        last = solved[-1]
+        flown = [b for b in last["frame"]["stations"] if "std" in b and not b["fixed"]]
+        assert all(0 < b["std"] < 0.3 and len(b["cov"]) == 3 for b in flown), flown
+        assert all(math.hypot(b["sx"] - b["x"], b["sy"] - b["y"]) < 1.0 for b in flown), flown
+        assert last["drawn"]["station_ellipses"] == len(flown) > 0
 
     # The tag appears once located, with its error ellipse's covariance.
     located = [s for s in samples if "located" in s["tags"]]
