@@ -55,6 +55,11 @@ def test_demo_flies_reports_and_cleans_up(tmp_path: Path) -> None:
         assert (out / "run" / name).stat().st_size > 10_000, name
     assert "gcs demo: tag 200 (whole run): median error" in output
     assert "deployed" in summary["tags"]["200"]  # the figures once the cover was met, or None
+    # The final network solve, scored against the simulator's truth after the run.
+    truth = summary["network"]["truth"]
+    assert truth["stations"] == summary["base_stations"] - 3, summary["network"]
+    assert truth["solved_rmse_m"] < max(3 * truth["predicted_rmse_m"], 0.05), truth
+    assert "gcs demo: network solve of" in output
     stats = json.loads((out / "sim_stats.json").read_text())  # written as the simulator stops
     assert all(not v["armed"] for v in stats["vehicles"])
     assert processes_mentioning(str(out)) == []
