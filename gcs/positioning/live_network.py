@@ -28,6 +28,16 @@ The problem handed to ``solve_network`` (module docstring of ``gcs.positioning.n
               σ_p = ``LANDING_PRIOR_SIGMA_M`` (until a drift model sets it per station)
     initial   the previous solution (a new station's row NaN: it starts from its prior)
 
+so that, over the free stations x and the accepted pairs A,
+
+    x̂ = argmin ½ Σ_{(i,j)∈A} c²ρ(z_ij²/c²) + ½ Σ_k ‖x_k − x̄_k‖² / σ_p²,
+    z_ij = (‖x_i − x_j‖ − d_ij) / σ_ij
+
+(Cauchy ρ, consensus rejection, a least-squares refit), with Cov(x̂_k) ≈ [H⁻¹]_kk from the
+normal matrix at the refit. Each station is reported with that 2×2 block C_k and
+σ_k = √tr C_k; its 95 % ellipse (the page's) has semi-axes √(χ²₂(0.95) λ) = √(5.991 λ) along
+the eigenvectors of C_k, λ its eigenvalues.
+
 What the tracker uses
 ---------------------
 :meth:`LiveNetwork.anchor_position`: a station's solved position once a converged solve gives
@@ -302,17 +312,12 @@ class LiveNetwork:
             sigma_m=self.sigma_m,
         )
 
-    def accept(self, solution: LiveSolution) -> list[int]:
-        """Keep ``solution``; returns the nodes whose anchor position it changes."""
-        old = self.solution
+    def accept(self, solution: LiveSolution) -> None:
+        """Keep ``solution``: ``anchor_position`` and ``station`` answer from it from now on.
+        A solve that did not converge replaces the last one too, and its stations fall back
+        to their registered positions: a wrong fit is worse than a landing report."""
         self.solution = solution
         self.solves += 1
-        changed = []
-        for k, node in enumerate(solution.nodes.tolist()):
-            before = None if old is None or k >= len(old.nodes) else old.usable[k]
-            if solution.usable[k] or before:
-                changed.append(int(node))
-        return changed
 
     def anchor_position(self, node: int) -> np.ndarray:
         """Where the tag tracker puts station ``node``: solved if usable, else registered."""
