@@ -2,9 +2,12 @@
 
 sim_vehicle (its own process, sped up, with its UWB console) and `gcs run` (its own process)
 talk over UDP on 127.0.0.1; both flavours, with and without 20 % packet loss on the link,
-PX4 signed. What is asserted is what must hold whatever the engine's tuning: no crash, a
-summary with `gcs simulate`'s keys, stations registered, every vehicle disarmed on the floor
-by the simulator's own truth, and a complete run directory whose tlogs pymavlink reads.
+PX4 signed; the lossy PX4 run also drifts (odometry, 0.05 m/√s while flying), so its stations
+land where they believe they are, tens of centimetres from where they are, and the live
+network solve has something to correct. What is asserted is what must hold whatever the engine's
+tuning: no crash, a summary with `gcs simulate`'s keys, stations registered, every vehicle
+disarmed on the floor by the simulator's own truth, a complete run directory whose tlogs
+pymavlink reads, and a network solve within a few σ of the simulator's truth.
 """
 
 from __future__ import annotations
@@ -50,12 +53,14 @@ def read_tlog(path: Path) -> tuple[Counter, set[int], list]:
 
 
 @pytest.mark.parametrize(
-    ("flavor", "loss"),
-    [("px4", 0.0), ("ardupilot", 0.0), ("px4", 0.2), ("ardupilot", 0.2)],
-    ids=["px4", "ardupilot", "px4-loss20", "ardupilot-loss20"],
+    ("flavor", "loss", "drift"),
+    [("px4", 0.0, 0.0), ("ardupilot", 0.0, 0.0), ("px4", 0.2, 0.05), ("ardupilot", 0.2, 0.0)],
+    ids=["px4", "ardupilot", "px4-loss20-drift", "ardupilot-loss20"],
 )
-def test_deploy_small(flavor: str, loss: float, tmp_path: Path, simulate_keys: set[str]) -> None:
-    extra: list[object] = ["--flavor", flavor, "--loss", loss, "--seed", 3]
+def test_deploy_small(
+    flavor: str, loss: float, drift: float, tmp_path: Path, simulate_keys: set[str]
+) -> None:
+    extra: list[object] = ["--flavor", flavor, "--loss", loss, "--seed", 3, "--drift", drift]
     if flavor == "px4":
         key = tmp_path / "fleet.key"
         key.write_text(bytes(range(40, 72)).hex())
@@ -118,6 +123,8 @@ def test_deploy_small(flavor: str, loss: float, tmp_path: Path, simulate_keys: s
     scored = rundir.network_errors(network, truth)
     assert scored["stations"] == len(flown), scored
     assert scored["solved_rmse_m"] < max(3 * scored["predicted_rmse_m"], 0.05), scored
+    if drift:  # the solve takes the drift out of the landing reports
+        assert scored["solved_rmse_m"] < scored["registered_rmse_m"] / 3, scored
     tags = [json.loads(line) for line in (run / "tags.jsonl").read_text().splitlines()]
     assert tags and all(t["tag"] == 200 and math.isfinite(t["x"]) for t in tags)
     assert summary["tags"]["200"]["median_error_m"] < 2.0
