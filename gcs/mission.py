@@ -241,7 +241,7 @@ class Supervisor:
             anchor_height_m=uwb.anchor_height_m,
             sigma_m=uwb.range_sigma_m,
         )
-        self.network = NetworkService(
+        self.network_solver = NetworkService(
             LiveNetwork(uwb.range_sigma_m), self._on_network_solution, self._on_network_error
         )
         self.uwb: UwbFeed | None = None
@@ -503,7 +503,7 @@ class Supervisor:
 
         def on_frame(frame) -> None:
             t = self.clock.now()
-            self.network.on_frame(frame)
+            self.network_solver.on_frame(frame)
             for estimate in self.positioning.on_frame(frame):
                 self.run_dir.tag({"t": round(t, 3), **estimate.as_dict()})
 
@@ -1072,8 +1072,8 @@ class Supervisor:
                 slot = self.uavs[uav]
                 node = slot.entry.uwb_node
                 # The start box's three are surveyed: the network's fixed frame.
-                self.network.add_station(node, position, slot.first_three)
-                self.positioning.set_anchor(node, self.network.network.anchor_position(node))
+                self.network_solver.add_station(node, position, slot.first_three)
+                self.positioning.set_anchor(node, self.network_solver.network.anchor_position(node))
             self.run_dir.write_json("base_stations.json", self._stations_doc(out))
         for uav in out.land:
             slot = self.uavs[uav]
@@ -1095,7 +1095,7 @@ class Supervisor:
                 "uwb_node": node,
                 "position": [round(position[0], 3), round(position[1], 3)],
             }
-            solved = self.network.network.station(node)
+            solved = self.network_solver.network.station(node)
             if solved is not None:
                 doc |= {
                     "solved": [round(float(c), 3) for c in solved["position"]],
@@ -1110,7 +1110,7 @@ class Supervisor:
     # ----- the network solve (gcs.network_service) -------------------------------------------
     def _on_network_solution(self, solution: LiveSolution, seconds: float) -> None:
         """A solve is back (loop thread): move the tracker's anchors, log it."""
-        net = self.network.network
+        net = self.network_solver.network
         for node in solution.nodes.tolist():
             self.positioning.set_anchor(node, net.anchor_position(node))
         detail = solution.event()
@@ -1126,12 +1126,12 @@ class Supervisor:
 
     def _network_doc(self) -> dict[str, Any]:
         """summary.json's ``network``: the final solve, per station registered vs solved."""
-        net = self.network.network
+        net = self.network_solver.network
         final = net.solution
         return {
             "solves": net.solves,
-            "failures": self.network.failures,
-            "solve_ms": _percentiles(self.network.solve_times_s),
+            "failures": self.network_solver.failures,
+            "solve_ms": _percentiles(self.network_solver.solve_times_s),
             "prior_sigma_m": net.prior_sigma_m,
             "frames": net.ranges.frames,
             "samples": net.ranges.samples,
@@ -1316,7 +1316,7 @@ class Supervisor:
             results = await self.net.land_all(self.clock.wall(self.fleet.timeouts.shutdown_s))
             self.log_event("gcs", "land_all", None, results={str(k): v for k, v in results.items()})
             await self._disarm_grounded()
-        await self.network.finish(FINAL_SOLVE_S)
+        await self.network_solver.finish(FINAL_SOLVE_S)
         summary = self._summary(exit_code, reason, results)
         if exit_code == 0 and summary["collisions"]:
             # A deployment that touched a wall or another UAV is no success, cover or not.
@@ -1344,7 +1344,7 @@ class Supervisor:
         layers.write(self.run_dir.path / "belief.npz", self.beliefs)
         if self.uwb is not None:
             self.uwb.close()
-        self.network.close()
+        self.network_solver.close()
         if self.net is not None:
             await self.net.close()
         if self.engine is not None:

@@ -199,7 +199,7 @@ class LiveSource:
         """A station where it registered and, once the network solve has it, where the solve
         puts it with its covariance (xx, xy, yy) m² and σ = √tr m: the page's ellipse."""
         doc: dict[str, Any] = {"sysid": slot.sysid, "x": _r(position[0]), "y": _r(position[1])}
-        solved = self.sup.network.network.station(slot.entry.uwb_node)
+        solved = self.sup.network_solver.network.station(slot.entry.uwb_node)
         if solved is not None:
             sx, sy = solved["position"]
             doc |= {
