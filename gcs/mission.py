@@ -1115,6 +1115,27 @@ class Supervisor:
             self.positioning.set_anchor(node, net.anchor_position(node))
         detail = solution.event()
         self.log_event("gcs", "network_solve", None, solve_s=round(seconds, 4), **detail)
+        sysid = {s.entry.uwb_node: s.sysid for s in self.uavs}
+        self.run_dir.network(
+            {
+                "engine_t": round(self._engine_time(), 3),
+                "module_time_s": detail["module_time_s"],
+                "stations": [
+                    {
+                        "sysid": sysid.get(int(node)),
+                        "x": round(float(p[0]), 3),
+                        "y": round(float(p[1]), 3),
+                        "cov": [round(float(c), 6) for c in (cov[0, 0], cov[0, 1], cov[1, 1])],
+                        "std": round(float(std), 4),
+                        "fixed": bool(fixed),
+                    }
+                    for node, p, cov, std, fixed in zip(
+                        solution.nodes, solution.positions, solution.covariance,
+                        solution.sigma_m, solution.fixed, strict=True,
+                    )
+                ],
+            }
+        )  # fmt: skip
         log.info(
             "network solve: %d stations, %d/%d links, residual RMS %s m, %.3f s",
             detail["stations"], detail["links_used"], detail["pairs"], detail["residual_rms_m"],

@@ -7,6 +7,8 @@
                        (``bridge``, ``engine`` or ``gcs``), ``event``, ``sysid``, details
 ``tlogs/``             one MAVLink telemetry log per link (pymavlink-readable)
 ``tags.jsonl``         live tag estimates (scenario frame, m), flushed as they come
+``network.jsonl``      every network solve: ``engine_t``, and per station its sysid, solved
+                       ``x``, ``y`` (m), ``cov`` (xx, xy, yy) m², ``std`` (√tr) m, ``fixed``
 ``trajectory.npz``     the fleet at every law tick: ``t`` (T,), ``position`` (T, N, 3)
                        scenario-frame m, ``phase`` (T, N) codes into ``phase_names``, ``sysid``;
                        per tick ``tick_latency_s`` (slot to answer) and ``engine_step_s``
@@ -101,6 +103,7 @@ class RunDir:
         self.tlog_dir = self.path / "tlogs"
         self._events: IO[str] = open(self.path / "events.jsonl", "a", buffering=1)  # noqa: SIM115
         self._tags: IO[str] = open(self.path / "tags.jsonl", "a", buffering=1)  # noqa: SIM115
+        self._network: IO[str] = open(self.path / "network.jsonl", "a", buffering=1)  # noqa: SIM115
         self.events_written = 0
 
     def event(self, record: dict[str, Any]) -> None:
@@ -113,6 +116,11 @@ class RunDir:
         if self._tags.closed:
             return
         self._tags.write(dumps(_clean(record)) + "\n")
+
+    def network(self, record: dict[str, Any]) -> None:
+        if self._network.closed:
+            return
+        self._network.write(dumps(_clean(record)) + "\n")
 
     def write_json(self, name: str, data: Any) -> Path:
         return write_json(self.path / name, data)
@@ -143,7 +151,7 @@ class RunDir:
         return path
 
     def close(self) -> None:
-        for fh in (self._events, self._tags):
+        for fh in (self._events, self._tags, self._network):
             if not fh.closed:
                 fh.close()
 

@@ -2,10 +2,11 @@
 
 Everything is read once from the run directory: ``trajectory.npz`` (positions and law phases
 per tick), ``events.jsonl`` (stations as the engine registered them, the event log),
-``tags.jsonl`` (tag estimates) and ``belief.npz`` (the GCS's belief map, as learned; a run
-recorded before it existed replays without a map). The time axis is the engine's (0 at the
-first law tick), as ``trajectory.npz`` has it; events and tags, stamped in mission time, are
-shifted by the ``deployment_start`` event's time.
+``tags.jsonl`` (tag estimates), ``network.jsonl`` (each network solve's stations and their
+covariances: the page's station ellipses) and ``belief.npz`` (the GCS's belief map, as
+learned; a run recorded before these existed replays without them). The time axis is the
+engine's (0 at the first law tick), as ``trajectory.npz`` has it; events and tags, stamped in
+mission time, are shifted by the ``deployment_start`` event's time.
 
 The page asks for the state at a time over HTTP (``/api/frame?t=``): a request, not a command,
 and the WebSocket stays read-only.
@@ -85,6 +86,9 @@ class ReplaySource:
                     rec = dict(rec, t=rec["t"] - self.offset)
                     self.tags.setdefault(int(rec["tag"]), []).append(rec)
         self.tag_t = {tag: [r["t"] for r in recs] for tag, recs in self.tags.items()}
+        network_path = run_dir / "network.jsonl"
+        self.solves = load_jsonl(network_path) if network_path.exists() else []
+        self.solve_t = [float(r["engine_t"]) for r in self.solves]
         belief = run_dir / "belief.npz"
         self.belief = np.load(belief) if belief.exists() else None
         self.belief_t = self.belief["t"] if self.belief is not None else np.zeros(0)
@@ -174,6 +178,14 @@ class ReplaySource:
             for ts, sysid, x, y in self.stations
             if ts <= t_k + 1e-6
         ]
+        j = bisect.bisect_right(self.solve_t, t_k + 1e-6) - 1
+        if j >= 0:  # the latest network solve by then: solved positions and ellipses
+            solved = {st["sysid"]: st for st in self.solves[j]["stations"]}
+            for doc in stations:
+                st = solved.get(doc["sysid"])
+                if st is not None:
+                    doc |= {"sx": st["x"], "sy": st["y"], "cov": st["cov"], "std": st["std"],
+                            "fixed": st["fixed"]}  # fmt: skip
         tags = []
         for tag, recs in sorted(self.tags.items()):
             j = bisect.bisect_right(self.tag_t[tag], t_k) - 1

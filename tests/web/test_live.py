@@ -266,6 +266,12 @@ def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: Pa
         e for e in events if e.get("event") == "station_registered" and e["engine_t"] <= t[k] + 1e-6
     ]
     assert int(shown["stations"]) == len(registered) == shown["drawn"]["stations"]
+    # The station ellipses of the latest network solve by then (none before the first).
+    solves = [json.loads(line) for line in (run / "network.jsonl").read_text().splitlines()]
+    assert solves, "no network solve recorded"
+    before = [r for r in solves if r["engine_t"] <= t[k] + 1e-6]
+    flown = [st for st in before[-1]["stations"] if not st["fixed"]] if before else []
+    assert shown["drawn"]["station_ellipses"] == len(flown)
     m = int(np.searchsorted(belief["t"], t[k] + 1e-9, side="right")) - 1
     assert frame["cover"] == pytest.approx(float(belief["cover"][m]), abs=1e-4)
     assert np.array_equal(_codes(shown), belief["codes"][m].ravel())
