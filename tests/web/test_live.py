@@ -12,6 +12,7 @@ import base64
 import concurrent.futures
 import itertools
 import json
+import math
 import re
 import subprocess
 import time
@@ -181,6 +182,19 @@ def test_live_page_follows_the_deployment(live_run: dict[str, Any]) -> None:
         int(s["stations"]) == counts[-1] and s["drawn"]["stations"] == counts[-1] for s in samples
     )
 
+    # The network solve's stations: once a solve includes a flown station, the state carries
+    # its solved position, covariance and σ, and the page draws its uncertainty ellipse.
+    solved = [
+        s for s in samples if any(b.get("cov") and not b["fixed"] for b in s["frame"]["stations"])
+    ]
+    if counts[-1] > 3:
+        assert solved, "no flown station with a network-solve covariance reached the page"
+        last = solved[-1]
+        flown = [b for b in last["frame"]["stations"] if "std" in b and not b["fixed"]]
+        assert all(0 < b["std"] < 0.3 and len(b["cov"]) == 3 for b in flown), flown
+        assert all(math.hypot(b["sx"] - b["x"], b["sy"] - b["y"]) < 1.0 for b in flown), flown
+        assert last["drawn"]["station_ellipses"] == len(flown) > 0
+
     # The tag appears once located, with its error ellipse's covariance.
     located = [s for s in samples if "located" in s["tags"]]
     assert located, "the tag never appeared"
@@ -252,6 +266,12 @@ def test_replay_scrubs_to_the_recorded_state(live_run: dict[str, Any], watch: Pa
         e for e in events if e.get("event") == "station_registered" and e["engine_t"] <= t[k] + 1e-6
     ]
     assert int(shown["stations"]) == len(registered) == shown["drawn"]["stations"]
+    # The station ellipses of the latest network solve by then (none before the first).
+    solves = [json.loads(line) for line in (run / "network.jsonl").read_text().splitlines()]
+    assert solves, "no network solve recorded"
+    before = [r for r in solves if r["engine_t"] <= t[k] + 1e-6]
+    flown = [st for st in before[-1]["stations"] if not st["fixed"]] if before else []
+    assert shown["drawn"]["station_ellipses"] == len(flown)
     m = int(np.searchsorted(belief["t"], t[k] + 1e-9, side="right")) - 1
     assert frame["cover"] == pytest.approx(float(belief["cover"][m]), abs=1e-4)
     assert np.array_equal(_codes(shown), belief["codes"][m].ravel())
