@@ -51,6 +51,7 @@ class NetworkService:
         self.in_flight: asyncio.Future | None = None
         self.solve_times_s: list[float] = []  # one per solve (every few s): small
         self.failures = 0
+        self.closed = False  # frames still arrive while the run shuts down: collected, not solved
 
     def add_station(self, node: int, position: np.ndarray, fixed: bool) -> None:
         if self.network.add_station(node, position, fixed):
@@ -62,7 +63,7 @@ class NetworkService:
 
     def poke(self) -> None:
         """Start a solve if one is due and none is running (loop thread)."""
-        if self.in_flight is None and self.network.due():
+        if not self.closed and self.in_flight is None and self.network.due():
             self._start()
 
     def _start(self) -> None:
@@ -90,7 +91,7 @@ class NetworkService:
         """Wait for the running solve, then solve once more on everything collected (the
         run's final solution), each within ``timeout_s`` of wall time."""
         for _ in range(3):
-            if self.in_flight is None and self.network.fresh():
+            if not self.closed and self.in_flight is None and self.network.fresh():
                 self._start()
             if self.in_flight is None:
                 return
@@ -103,4 +104,5 @@ class NetworkService:
             await asyncio.sleep(0)  # the done callback runs before this returns
 
     def close(self) -> None:
+        self.closed = True
         self.pool.shutdown(wait=False, cancel_futures=True)

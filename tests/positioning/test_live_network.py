@@ -170,6 +170,12 @@ def test_solve_runs_off_the_loop_and_one_at_a_time(open_floor: World) -> None:
         await service.finish(30.0)
         task.cancel()
         service.close()
+        # Frames still arrive while the run shuts down (ArduCopter SITL, after "deployed"):
+        # collected, no solve started on the closed pool.
+        net.time_s += 10.0
+        for frame in frames:
+            service.on_frame(frame)
+        assert service.in_flight is None
         return ticks, answers
 
     ticks, answers = asyncio.run(main())
