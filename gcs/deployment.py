@@ -11,6 +11,10 @@ Each UAV goes through these phases (docs/deployment.md)::
     EXPLORE ──► TRANSIT ──► WAIT ──► LANDING ──► STATION
        │  (site assigned)   (at site)  (3 earlier stations committed)
        └──────────────► RETURN ──► HOME_LANDING ──► PARKED   (spare, once the plan is complete)
+
+A station retired (:meth:`DeploymentEngine.retire_stations`) is RETIRED; stations that lost
+their localisability with it, and the parked spares, take off and EXPLORE again, and the
+planner repairs the cover with localisable sites only (:mod:`gcs.repair`).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
-from . import kernels, law
+from . import kernels, law, repair
 from .belief import BeliefMap, PathGraph
 from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
 from .scenario import Mission
@@ -57,6 +61,7 @@ class Phase(Enum):
     HOME_LANDING = "home_landing"
     PARKED = "parked"
     LOST = "lost"
+    RETIRED = "retired"  # a base station that stopped serving, and its vehicle
 
 
 CODE = {phase: code for code, phase in enumerate(Phase)}
@@ -70,13 +75,14 @@ def in_phases(*phases: Phase) -> np.ndarray:
 
 
 FLYING = (Phase.EXPLORE, Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
+_GONE = (Phase.STATION, Phase.LOST, Phase.RETIRED)  # vehicles no plan can use
 AIRBORNE = (*FLYING, Phase.LANDING, Phase.HOME_LANDING)
 GOAL_SEEKING = (Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
 _AIRBORNE, _FLYING = in_phases(*AIRBORNE), in_phases(*FLYING)
 _GOAL_SEEKING = in_phases(*GOAL_SEEKING)
 _HEADING_FOR_GOAL = in_phases(Phase.TRANSIT, Phase.RETURN)
 _ASSIGNABLE = in_phases(Phase.EXPLORE, Phase.RETURN)
-_DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST)
+_DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
 
 
 class FieldStack:
@@ -168,6 +174,7 @@ class Commands:
 
     velocity: np.ndarray  # (N, 2) m/s in the scenario frame; NaN where the engine does not steer
     land: list[int] = field(default_factory=list)  # UAV indices to land now
+    take_off: list[int] = field(default_factory=list)  # landed UAVs to fly again (a repair)
 
 
 @dataclass
@@ -264,6 +271,12 @@ class DeploymentEngine:
         self._returning_since: dict[int, float] = {}  # spare → when it was sent home
         self._regained_spare = False  # a UAV came back to EXPLORE (see on_regained)
         self._spares_home_requested = False  # see request_spares_home
+        self._take_off_pending: list[int] = []  # landed UAVs to re-launch at the next tick
+        self._repairing = False  # plans after a retirement: localisable sites only
+        self.stations_retired: list[int] = []  # UAVs whose stations were retired, any reason
+        self.repair_sites: set[int] = set()  # sites of plans a fault called for
+        self._fault_replan = self._plan_is_repair = False
+        self._plans_finished = 0
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -355,8 +368,77 @@ class DeploymentEngine:
         site = self.site_of[uav]
         if site is not None and site.status is SiteStatus.PLANNED:
             self._release_site(uav)
+            self._fault_replan = True
         self._enter(uav, Phase.LOST)
         self.log(t, "uav_lost", uav)
+        if site is not None and site.status is SiteStatus.COMMITTED:
+            # Told to land but never confirmed: no station, and later ones may rely on it.
+            self._retire([uav], t, "lost before landing confirmed")
+
+    def retire_stations(self, uavs: list[int], t: float, reason: str) -> list[int]:
+        """Base stations (by UAV) that stopped serving: UWB silence, a fault, a critical
+        battery, a vehicle that moved. Their cells and the chain of located stations are
+        judged again on the belief map; stations no longer located are retired too (their
+        vehicles fly again), parked spares are re-launched, and the planner repairs the cover
+        with localisable sites only. Returns the UAVs retired as unlocalisable.
+        """
+        retiring = [
+            u
+            for u in uavs
+            if self.site_of[u] is not None and self.site_of[u].status in repair.LOCATED
+        ]
+        for uav in retiring:
+            self._enter(uav, Phase.RETIRED)
+        self._repairing = True
+        return self._retire(retiring, t, reason)
+
+    def _retire(self, uavs: list[int], t: float, reason: str) -> list[int]:
+        """Remove the stations of ``uavs`` and those that are then no longer located; re-launch
+        the latter and the parked spares; plan the repair."""
+        for uav in uavs:
+            self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
+            self._drop_station(uav)
+        unlocated = self._reorder_located()
+        for uav in unlocated:
+            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
+            self._drop_station(uav)
+            if self.phase[uav] is not Phase.LOST:
+                self._relaunch(uav)
+        for uav in np.nonzero(self.code == CODE[Phase.PARKED])[0]:
+            self._relaunch(int(uav))
+        self._needs_plan = self._fault_replan = True
+        self.plan_complete = False
+        self.cover_time = None
+        return unlocated
+
+    def _drop_station(self, uav: int) -> None:
+        self.planner.remove_site(self.site_of[uav])
+        self.site_of[uav] = None
+        self.stations_retired.append(uav)
+        if uav in self.landing_order:
+            self.landing_order.remove(uav)
+
+    def _relaunch(self, uav: int) -> None:
+        """A landed vehicle takes off again, a spare for the repair plan."""
+        self._enter(uav, Phase.EXPLORE)
+        self.goal[uav] = np.nan
+        self.fields.drop(uav)
+        self._take_off_pending.append(uav)
+
+    def _reorder_located(self) -> list[int]:
+        """Make the landing order valid for the stations left; the UAVs it cannot reach."""
+        self.landing_order, lost = repair.reorder_located(self.planner, self.landing_order)
+        return lost
+
+    def cover_shortfall(self) -> dict[str, int]:
+        """Cells the registered stations leave short of 3-LOS on the belief map, how many more
+        localisable stations would cover them, and the vehicles left (call after the run)."""
+        reachable = self._reachable_cache
+        gone = np.isin(self.code, [CODE[p] for p in _GONE])
+        return {
+            **repair.shortfall(self.planner, reachable & self._landable, reachable & self._cramped),
+            "vehicles_left": int(np.count_nonzero(~gone)),
+        }
 
     # ----- the tick --------------------------------------------------------------------------
     def step(self, t: float, positions: np.ndarray, velocities: np.ndarray, dt: float) -> Commands:
@@ -364,6 +446,8 @@ class DeploymentEngine:
         positions = np.asarray(positions, float)
         velocities = np.asarray(velocities, float)
         commands = Commands(np.full((self.n, 2), np.nan))
+        if self._take_off_pending:
+            commands.take_off, self._take_off_pending = self._take_off_pending, []
         if not self._started:
             self._start(t, positions, commands)
         if t - self._last_refresh >= self.params.map_refresh_s:
@@ -737,6 +821,11 @@ class DeploymentEngine:
             self._planning = self._plan_steps(
                 reachable & self._landable, reachable & self._cramped, len(self._available()), t
             )
+            # A fault before the first plan leaves nothing to repair: that plan is the first.
+            self._plan_is_repair = self._fault_replan and self._plans_finished > 0
+            self._fault_replan = False
+            if self._plan_is_repair:
+                self.log(t, "repair_plan", vehicles=len(self._available()))
         outstanding = any(s.status is not SiteStatus.REGISTERED for s in self.planner.sites)
         idle = self._planning is None and not self._needs_plan
         if (
@@ -764,7 +853,10 @@ class DeploymentEngine:
         # law ticks on (the Dijkstra kernel releases the GIL); it is used if the map has not
         # changed by the field steps, else traced again there.
         early: dict[int, tuple[PathGraph, Future[np.ndarray]]] = {}
-        planning = self.planner.plan(allowed, cramped, max_sites, t)
+        # A repair lands no station it cannot locate: the cover falls short instead.
+        planning = self.planner.plan(
+            allowed, cramped, max_sites, t, REQUIRED_VIEWS if self._repairing else 0
+        )
         while True:
             try:
                 picked = next(planning)
@@ -798,6 +890,7 @@ class DeploymentEngine:
                 next(self._planning)
             except StopIteration as finished:
                 self._planning = None
+                self._plans_finished += 1
                 self._assign(t, positions, finished.value)
                 if not self.plan_complete:
                     self.plan_complete = True
@@ -835,6 +928,8 @@ class DeploymentEngine:
                 continue
             uav = int(explorers[given[k]])
             site.uav = uav
+            if self._plan_is_repair:
+                self.repair_sites.add(site.index)
             self.site_of[uav] = site
             self.goal[uav] = site.position
             self.fields.set(uav, fields[k])

@@ -225,7 +225,12 @@ class StationPlanner:
         crowded[ys, xs] |= np.hypot(*(centres - position).transpose(2, 0, 1)) < spacing
 
     def plan(
-        self, allowed: np.ndarray, cramped: np.ndarray, max_sites: int, t: float
+        self,
+        allowed: np.ndarray,
+        cramped: np.ndarray,
+        max_sites: int,
+        t: float,
+        min_support: int = 0,
     ) -> Generator[Site | None, None, list[Site]]:
         """Add up to ``max_sites`` greedy sites on ``allowed`` cells, then on ``cramped`` ones.
 
@@ -243,6 +248,9 @@ class StationPlanner:
         the fleet in tiny gains. Such sites carry their ``support_needed`` and leave the
         deployment not localisable, but covered. When no lattice site gains at all, the search
         widens to every cell, with stations allowed CLOSE_SPACING_M apart.
+
+        ``min_support``: never step the support requirement below this (a repair asks for
+        REQUIRED_VIEWS: a station that cannot be located is no repair).
         """
         new: list[Site] = []
         count = self.count(ANY_STATUS).copy()
@@ -265,7 +273,7 @@ class StationPlanner:
             pool = _CandidatePool(self)
             yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
             while len(new) < max_sites and flat_demand.any():
-                choice = self._pick(pool, demand, flat_support)
+                choice = self._pick(pool, demand, flat_support, min_support)
                 if choice is None:
                     break
                 position, gain, needed = choice
@@ -286,11 +294,11 @@ class StationPlanner:
         return new
 
     def _pick(
-        self, pool: _CandidatePool, demand: np.ndarray, support: np.ndarray
+        self, pool: _CandidatePool, demand: np.ndarray, support: np.ndarray, min_support: int = 0
     ) -> tuple[np.ndarray, int, int] | None:
         """(position, gain, supporters required) of the next site, or None if nothing gains."""
         best: dict[int, tuple[np.ndarray, int]] = {}
-        for needed in range(REQUIRED_VIEWS, -1, -1):
+        for needed in range(REQUIRED_VIEWS, min_support - 1, -1):
             choice = pool.best(demand, EXACT_SHORTLIST, support, needed)
             if choice is not None:
                 best[needed] = choice

@@ -8,6 +8,10 @@ Sensing: by default the scenario's ray scan (OBSTACLE_DISTANCE, 72 sectors of 5Â
 ``proximity_sectors = P`` the vehicles report as ArduPilot's proximity library does over
 DISTANCE_SENSOR: the least range in each of P wedges of 360Â°/P (``sim_vehicle.world.
 wedge_minima``), which the engine takes as the live ground station does (``gcs.scans``).
+
+Faults (:class:`Faults`, off by default): base stations retired at a time or once deployed,
+and vehicles lost at random times (they land where they are and never answer again). They are
+drawn from a random generator of their own, so a run without faults is unchanged.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from sim_vehicle.dynamics import Limits, step_velocity_tracking
 from sim_vehicle.kernels import close_pairs
 from sim_vehicle.world import World, wedge_minima
 
-from . import metrics
+from . import metrics, repair
 from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
 from .scans import sector_map
 from .scenario import Mission, mission_of
@@ -34,6 +38,27 @@ SNAPSHOT_TIMES = (10.0, 20.0, 40.0, 50.0, 60.0)  # the paper's Fig. 2 panels
 ALTITUDE_GAIN = 1.5  # 1/s: altitude hold while flying
 LANDING_CONFIRM_S = 2.0  # touchdown to disarmed, as PX4's COM_DISARM_LAND default
 _AIRBORNE = in_phases(*AIRBORNE)  # by phase code
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Failures injected into a run, seeded by the run's seed."""
+
+    retire_stations: int = 0  # base stations retired at once, chosen at random
+    retire_at_s: float | None = None  # simulated time; None: once the deployment settled
+    lose_fraction: float = 0.0  # share of the fleet lost at random times
+    lose_within_s: float = 60.0  # loss times are uniform on (0, this]
+
+    @property
+    def active(self) -> bool:
+        return self.retire_stations > 0 or self.lose_fraction > 0
+
+
+@dataclass
+class _FaultLog:
+    retired: list[int] = field(default_factory=list)
+    lost: list[int] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)  # when a fault struck
 
 
 @dataclass
@@ -60,12 +85,15 @@ def simulate(
     mission: Mission | None = None,
     progress: Callable[[float, float], None] | None = None,
     proximity_sectors: int | None = None,
+    faults: Faults | None = None,
 ) -> SimulationResult:
     """Run one deployment to completion (or the scenario's time limit).
 
     The wall time counts from the engine's creation, once its compiled kernels are loaded.
     ``proximity_sectors``: report obstacles as that many proximity wedges (8: ArduPilot)
-    instead of the scenario's ray scan (see the module docstring).
+    instead of the scenario's ray scan (see the module docstring). ``faults``: stations
+    retired and vehicles lost during the run (:class:`Faults`); the summary then says whether
+    and how fast the cover came back.
     """
     mission = mission or mission_of(world)
     spec = world.spec
@@ -121,9 +149,36 @@ def simulate(
     t = 0.0
     cover_time = None
     v_cmd = np.zeros((n, 3))
+    faults = faults or Faults()
+    # Their own generator: drawing faults must not shift the fault-free run's random numbers.
+    fault_rng = np.random.default_rng([seed, 14])
+    loss_times = sorted(
+        fault_rng.uniform(0.0, faults.lose_within_s, round(faults.lose_fraction * n)).tolist()
+    )
+    retire_pending = faults.retire_stations > 0
+    struck = _FaultLog()
     while t < spec.time_limit_s:
         step += 1
         t = step * DT
+        while loss_times and loss_times[0] <= t:
+            loss_times.pop(0)
+            # The link is gone for good: the vehicle lands where it is, the engine is told.
+            flying_now = np.nonzero(_AIRBORNE[engine.code] & ~confirmed)[0]
+            if flying_now.size:
+                uav = int(fault_rng.choice(flying_now))
+                landing[uav] = True
+                engine.on_lost(uav, t)
+                struck.lost.append(uav)
+                struck.times.append(t)
+        due = engine.settled if faults.retire_at_s is None else t >= faults.retire_at_s
+        if retire_pending and due:
+            retire_pending = False
+            serving = [s.uav for s in engine.stations]
+            count = min(faults.retire_stations, len(serving))
+            chosen = fault_rng.choice(serving, size=count, replace=False).tolist()
+            engine.retire_stations(chosen, t, "injected")
+            struck.retired += chosen
+            struck.times.append(t)
         airborne = _AIRBORNE[engine.code] & ~confirmed
         if step % scan_every == 1 or scan_every == 1:
             scanning = np.nonzero(airborne & (pos[:, 2] > 0.05))[0]
@@ -136,6 +191,10 @@ def simulate(
             engine.observe_scans(scanning, pos[scanning, :2], ranges, localized)
         commands = engine.step(t, pos[:, :2], vel[:, :2], DT)
         landing[commands.land] = True
+        if commands.take_off:  # re-launched for a repair: it flies again
+            landing[commands.take_off] = False
+            confirmed[commands.take_off] = False
+            touchdown_at[commands.take_off] = np.nan
         steer = ~np.isnan(commands.velocity[:, 0]) & ~landing
         v_cmd[:, :2] = np.where(steer[:, None], commands.velocity, 0.0)
         v_cmd[:, 2] = np.where(
@@ -183,7 +242,7 @@ def simulate(
             progress(t, spec.time_limit_s)
         if engine.cover_time is not None and cover_time is None:
             cover_time = engine.cover_time
-        if engine.settled:
+        if engine.settled and not retire_pending and not loss_times:
             break
     snapshots.append(_snapshot(t, pos, engine))
     wall = time.perf_counter() - wall_start
@@ -215,7 +274,45 @@ def simulate(
         "wall_time_s": round(wall, 3),
         "realtime_factor": round(t / wall, 1),
     }
+    if faults.active:
+        summary.update(_fault_summary(engine, struck, cover, t))
     return SimulationResult(summary, stations, snapshots, np.array(trajectory), engine)
+
+
+def _fault_summary(
+    engine: DeploymentEngine, struck: _FaultLog, cover: dict[str, object], t: float
+) -> dict[str, object]:
+    """Whether the cover came back after the faults (on ground truth), how fast, and if not,
+    why."""
+    restored = cover["los3_fraction"] == 1.0 and bool(cover["localizable"])
+    last = max(struck.times, default=None)
+    since = None
+    if restored and last is not None and engine.cover_time is not None:
+        since = round(max(0.0, engine.cover_time - last), 2)
+    reason = None
+    if not restored:
+        short = engine.cover_shortfall()
+        reason = repair.shortfall_reason(
+            short["stations_needed"], short["vehicles_left"], short["cells_unreachable"]
+        )
+        if reason is None and cover["los3_fraction"] < 1.0:
+            reason = f"covered on the belief map, {cover['uncovered_cells']} cells short in truth"
+        elif reason is None:
+            reason = (
+                "not localisable in truth: a station sees "
+                f"{cover['min_earlier_views']} earlier ones"
+            )
+        if not engine.settled:
+            reason += f"; time limit {t:.0f} s reached"
+    return {
+        "cover_restored": restored,
+        "time_to_restore_s": since,
+        "stations_retired": len(struck.retired),
+        "stations_unlocalisable": sum(e.kind == "station_unlocalisable" for e in engine.events),
+        "vehicles_lost": len(struck.lost),
+        "repair_stations": sum(s.index in engine.repair_sites for s in engine.stations),
+        "not_restored_reason": reason,
+    }
 
 
 def _snapshot(t: float, pos: np.ndarray, engine: DeploymentEngine) -> Snapshot:

@@ -40,6 +40,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="report obstacles as P proximity wedges, the least range in each (8: ArduPilot's "
         "DISTANCE_SENSOR sectors), not the scenario's ray scan",
     )
+    faults = parser.add_argument_group("faults (seeded by the run's seed)")
+    faults.add_argument(
+        "--retire-stations",
+        metavar="K",
+        type=int,
+        default=0,
+        help="retire K random base stations at once; the engine repairs the cover",
+    )
+    faults.add_argument(
+        "--retire-at",
+        metavar="SECONDS|deployed",
+        type=_retire_time,
+        default=None,
+        help="when to retire them: a simulated time, or 'deployed' (default: once settled)",
+    )
+    faults.add_argument(
+        "--lose-fraction",
+        metavar="F",
+        type=float,
+        default=0.0,
+        help="lose this share of the fleet at random times (each lands where it is, for good)",
+    )
+    faults.add_argument(
+        "--lose-within",
+        metavar="SECONDS",
+        type=float,
+        default=60.0,
+        help="loss times are uniform on (0, SECONDS] of simulated time (default 60)",
+    )
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
     parser.add_argument(
         "--out", metavar="DIR", type=Path, help="write figures (a sweep: table and plot) to DIR"
@@ -65,6 +94,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _retire_time(text: str) -> float | None:
+    if text == "deployed":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is neither seconds nor 'deployed'") from None
+
+
+def _faults(args: argparse.Namespace):
+    from .simulate import Faults
+
+    return Faults(args.retire_stations, args.retire_at, args.lose_fraction, args.lose_within)
+
+
 def _seed_range(text: str) -> list[int]:
     try:
         lo, _, hi = text.partition("-")
@@ -81,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
         worlds = [load_world(ref) for ref in args.scenario.split(",")]  # validate first
         return _sweep(args, worlds)
     world = load_world(args.scenario)  # validate before any work
-    result = _simulate_with_progress(world, args.seed, args.uavs, args.proximity_sectors)
+    result = _simulate_with_progress(
+        world, args.seed, args.uavs, args.proximity_sectors, _faults(args)
+    )
     summary = result.summary
     print(json.dumps(summary, indent=2))
     if args.json:
@@ -92,10 +138,13 @@ def run(args: argparse.Namespace) -> int:
 
         for path in write_simulation_figures(world, result, args.out):
             print(f"wrote {path}", file=sys.stderr)
-    return 0 if summary["completion_time_s"] is not None else 1
+    done = summary.get("cover_restored", summary["completion_time_s"] is not None)
+    return 0 if done else 1
 
 
-def _simulate_with_progress(world, seed: int, uavs: int | None, proximity: int | None = None):
+def _simulate_with_progress(
+    world, seed: int, uavs: int | None, proximity: int | None = None, faults=None
+):
     from .simulate import simulate
 
     columns = (
@@ -112,6 +161,7 @@ def _simulate_with_progress(world, seed: int, uavs: int | None, proximity: int |
             uavs=uavs,
             progress=lambda t, _: progress.update(task, completed=t),
             proximity_sectors=proximity,
+            faults=faults,
         )
 
 
@@ -132,6 +182,7 @@ def _sweep(args: argparse.Namespace, worlds: list) -> int:
             args.seeds,
             uavs=args.uavs,
             proximity=args.proximity_sectors,
+            faults=_faults(args),
             workers=args.workers,
             scheduler=args.scheduler,
             retries=args.retries,
@@ -160,7 +211,7 @@ def _sweep(args: argparse.Namespace, worlds: list) -> int:
         plot = plot_distributions(sweep, args.out / "sweep.png")
         for path in [*write_table(sweep, args.out), plot]:
             print(f"wrote {path}", file=sys.stderr)
-    completed = all(r["completion_time_s"] is not None for r in sweep.ok)
+    completed = all(r.get("cover_restored", r["completion_time_s"] is not None) for r in sweep.ok)
     return 0 if completed and not sweep.failed else 1
 
 
@@ -173,3 +224,8 @@ def _print_sweep(summaries: list[dict], stats: dict) -> None:
         )
     failed = [s["seed"] for s in summaries if s.get("completion_time_s") is None]
     print(f"seeds not completed: {failed or 'none'}")
+    if any("cover_restored" in s for s in summaries):
+        broken = [s for s in summaries if not s["cover_restored"]]
+        print(f"seeds not restored: {[s['seed'] for s in broken] or 'none'}")
+        for s in broken:
+            print(f"  seed {s['seed']}: {s['not_restored_reason']}")

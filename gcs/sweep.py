@@ -35,12 +35,22 @@ TIMING_KEYS = frozenset({"wall_time_s", "realtime_factor"})  # the machine's, no
 ROW_KEYS = ("scenario", "seed", "status", "attempts", "error")  # first columns of the table
 
 
-def run_one(spec: ScenarioSpec, label: str, seed: int, uavs: int | None, proximity: int | None):
-    """One seed's summary; runs on a worker (the world is rebuilt there from its spec)."""
+def run_one(
+    spec: ScenarioSpec,
+    label: str,
+    seed: int,
+    uavs: int | None,
+    proximity: int | None,
+    faults=None,
+):
+    """One seed's summary; runs on a worker (the world is rebuilt there from its spec).
+
+    ``faults``: a :class:`gcs.simulate.Faults` (a frozen dataclass, it pickles), or None.
+    """
     from .simulate import simulate
 
     world = World(spec, label)
-    return simulate(world, seed=seed, uavs=uavs, proximity_sectors=proximity).summary
+    return simulate(world, seed=seed, uavs=uavs, proximity_sectors=proximity, faults=faults).summary
 
 
 @dataclass
@@ -88,6 +98,7 @@ def run_sweep(
     seeds: Sequence[int],
     uavs: int | None = None,
     proximity: int | None = None,
+    faults=None,
     workers: int | None = None,
     scheduler: str | None = None,
     client=None,
@@ -98,19 +109,19 @@ def run_sweep(
 
     ``client``: a ``distributed.Client`` to use as it is; else ``scheduler`` (an address) or a
     LocalCluster of ``workers`` processes (default: one per core), closed afterwards;
-    ``workers = 0``: in this process.
+    ``workers = 0``: in this process. ``faults``: injected into every run (see ``run_one``).
     """
     jobs = [(w, s) for w in worlds for s in seeds]
     if client is None and scheduler is None and workers == 0:
-        rows = [_run_here(w, s, uavs, proximity, retries, on_done) for w, s in jobs]
+        rows = [_run_here(w, s, uavs, proximity, retries, on_done, faults) for w, s in jobs]
         return Sweep(rows)
     if client is not None:
-        return Sweep(_run_dask(client, jobs, uavs, proximity, retries, on_done))
+        return Sweep(_run_dask(client, jobs, uavs, proximity, retries, on_done, faults))
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
         with Client(scheduler) as remote:
-            return Sweep(_run_dask(remote, jobs, uavs, proximity, retries, on_done))
+            return Sweep(_run_dask(remote, jobs, uavs, proximity, retries, on_done, faults))
     n = workers or os.cpu_count() or 1
     # One thread per worker: a run is single-threaded numpy/numba, and the GIL would share it.
     with (
@@ -119,7 +130,7 @@ def run_sweep(
         ) as cluster,
         Client(cluster) as local,
     ):
-        return Sweep(_run_dask(local, jobs, uavs, proximity, retries, on_done))
+        return Sweep(_run_dask(local, jobs, uavs, proximity, retries, on_done, faults))
 
 
 def _run_here(
@@ -129,10 +140,12 @@ def _run_here(
     proximity: int | None,
     retries: int,
     on_done: Callable[[dict[str, object]], None] | None,
+    faults=None,
 ) -> dict[str, object]:
     for attempt in range(1, retries + 2):
         try:
-            row = _ok_row(run_one(world.spec, world.label, seed, uavs, proximity), attempt)
+            summary = run_one(world.spec, world.label, seed, uavs, proximity, faults)
+            row = _ok_row(summary, attempt)
             break
         except Exception as exc:  # any failure of one seed is that seed's row, not the sweep's
             row = _failed_row(world.spec.name, seed, attempt, exc)
@@ -148,6 +161,7 @@ def _run_dask(
     proximity: int | None,
     retries: int,
     on_done: Callable[[dict[str, object]], None] | None,
+    faults=None,
 ) -> list[dict[str, object]]:
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
@@ -155,7 +169,7 @@ def _run_dask(
     def submit(k: int, attempt: int):
         world, seed = jobs[k]
         return client.submit(
-            run_one, world.spec, world.label, seed, uavs, proximity,
+            run_one, world.spec, world.label, seed, uavs, proximity, faults,
             key=f"simulate-{world.spec.name}-{seed}-{k}-{attempt}", retries=retries, pure=False,
         )  # fmt: skip
 

@@ -1,0 +1,120 @@
+"""Station loss and repair: which stations stay located after some are retired, and why a
+repair falls short.
+
+A base station is *located* when it ranges in line of sight to ≥ 3 stations located before it
+(the landing rule, docs/deployment.md): the first three are surveyed. When stations are retired
+(UWB silence, a fault, a critical battery, a vehicle that moved) the chain is judged again on
+what remains: the first three survivors in landing order are the base, and every other survivor
+must be reachable from it through stations that each see ≥ 3 already located ones. Survivors
+that cannot be reached have lost their localisability: they are retired too, and their vehicles
+fly again as spares.
+
+"Sees" is the planner's *support* (``Site.core``: within r_uwb − margins and in sight after both
+ends shift by the landing tolerance), judged on the ground station's belief map, never on
+ground truth. :func:`support_matrix`, :func:`located_order` and :func:`shortfall_reason`
+are pure; :func:`reorder_located` and :func:`shortfall` read the planner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .landing import ANY_STATUS, REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+
+LOCATED = (SiteStatus.COMMITTED, SiteStatus.REGISTERED)  # told to land, or landed
+
+
+def support_matrix(sites: list[Site], cells: np.ndarray) -> np.ndarray:
+    """(K, K) bool: ``[i, j]`` when station j supports station i (i's cell in j's core).
+
+    ``cells`` (K,) are the flat padded cells of the stations, in the order of ``sites``.
+    """
+    k = len(sites)
+    supports = np.zeros((k, k), dtype=bool)
+    for j, site in enumerate(sites):
+        supports[:, j] = np.isin(cells, site.core)
+    np.fill_diagonal(supports, False)
+    return supports
+
+
+def located_order(
+    supports: np.ndarray, required: int = REQUIRED_VIEWS
+) -> tuple[list[int], list[int]]:
+    """A landing order of stations 0..K−1 (given in landing order) in which each station after
+    the first three sees ≥ ``required`` earlier ones, and the stations no such order reaches.
+
+    The base is stations 0, 1, 2. Stations are added in rounds, each round every station that
+    sees ``required`` located ones, in their old order: the largest located set, since
+    locating a station never takes support from another.
+    """
+    k = len(supports)
+    located = np.zeros(k, dtype=bool)
+    located[: min(3, k)] = True
+    order = list(range(min(3, k)))
+    while True:
+        seen = supports[:, located].sum(axis=1)
+        joining = np.nonzero(~located & (seen >= required))[0]
+        if joining.size == 0:
+            break
+        located[joining] = True
+        order += joining.tolist()
+    return order, np.nonzero(~located)[0].tolist()
+
+
+def shortfall_reason(
+    stations_needed: int, vehicles_left: int, cells_unreachable: int
+) -> str | None:
+    """Why cover is not back, in words; None when nothing is missing."""
+    parts = []
+    if stations_needed > vehicles_left:
+        parts.append(f"needs {stations_needed} more stations, {vehicles_left} vehicles left")
+    if cells_unreachable:
+        parts.append(f"{cells_unreachable} free cells have no localisable site to cover them")
+    if not parts and stations_needed:
+        parts.append(f"{stations_needed} more stations needed; deployment still under way")
+    return "; ".join(parts) or None
+
+
+def reorder_located(
+    planner: StationPlanner, landing_order: list[int]
+) -> tuple[list[int], list[int]]:
+    """The located stations' UAVs in a valid landing order, and those no order reaches."""
+    rank = {uav: k for k, uav in enumerate(landing_order)}
+    sites = sorted((s for s in planner.sites if s.status in LOCATED), key=lambda s: rank[s.uav])
+    if not sites:
+        return [], []
+    cells = planner.belief.cells_of(np.array([s.position for s in sites]))
+    flat = cells[:, 0] * planner.belief.shape[1] + cells[:, 1]
+    kept, lost = located_order(support_matrix(sites, flat))
+    return [sites[k].uav for k in kept], [sites[k].uav for k in lost]
+
+
+def shortfall(planner: StationPlanner, allowed: np.ndarray, cramped: np.ndarray) -> dict[str, int]:
+    """Known-free cells fewer than three registered stations see, the localisable stations a
+    full plan would add for them, and the cells that plan still leaves short.
+
+    The plan runs to the end at once and is undone: call it when the run is over.
+    """
+    served = (SiteStatus.REGISTERED,)
+    free = planner.belief.known_free
+    missing = free & (planner.count(served) < REQUIRED_VIEWS)
+    if not missing.any():
+        return {"cells_uncovered": 0, "stations_needed": 0, "cells_unreachable": 0}
+    kept = planner.sites
+    planner.sites = [s for s in kept if s.status in served]
+    planner._counts.clear()
+    planning = planner.plan(allowed, cramped, 10**6, 0.0, REQUIRED_VIEWS)
+    while True:
+        try:
+            next(planning)
+        except StopIteration as finished:
+            needed = len(finished.value)
+            break
+    still = free & (planner.count(ANY_STATUS) < REQUIRED_VIEWS)
+    planner.sites = kept
+    planner._counts.clear()
+    return {
+        "cells_uncovered": int(np.count_nonzero(missing)),
+        "stations_needed": needed,
+        "cells_unreachable": int(np.count_nonzero(still)),
+    }
