@@ -67,12 +67,22 @@ def shortfall_reason(
     """Why cover is not back, in words; None when nothing is missing."""
     parts = []
     if stations_needed > vehicles_left:
-        parts.append(f"needs {stations_needed} more stations, {vehicles_left} vehicles left")
+        parts.append(
+            f"needs {_count(stations_needed, 'more station')}, "
+            f"{_count(vehicles_left, 'vehicle')} left"
+        )
     if cells_unreachable:
-        parts.append(f"{cells_unreachable} free cells have no localisable site to cover them")
+        parts.append(
+            f"{_count(cells_unreachable, 'free cell')} short of 3-LOS with no localisable "
+            "site to cover them"
+        )
     if not parts and stations_needed:
-        parts.append(f"{stations_needed} more stations needed; deployment still under way")
+        parts.append(f"{_count(stations_needed, 'more station')} needed, not yet landed")
     return "; ".join(parts) or None
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def reorder_located(

@@ -45,9 +45,10 @@ class Faults:
     """Failures injected into a run, seeded by the run's seed."""
 
     retire_stations: int = 0  # base stations retired at once, chosen at random
-    retire_at_s: float | None = None  # simulated time; None: once the deployment settled
+    retire_at_s: float | None = None  # simulated time; None: once the cover is complete
     lose_fraction: float = 0.0  # share of the fleet lost at random times
-    lose_within_s: float = 60.0  # loss times are uniform on (0, this]
+    lose_within_s: float = 60.0  # loss times are uniform on (lose_after_s, this]
+    lose_after_s: float = 0.0
 
     @property
     def active(self) -> bool:
@@ -153,7 +154,9 @@ def simulate(
     # Their own generator: drawing faults must not shift the fault-free run's random numbers.
     fault_rng = np.random.default_rng([seed, 14])
     loss_times = sorted(
-        fault_rng.uniform(0.0, faults.lose_within_s, round(faults.lose_fraction * n)).tolist()
+        fault_rng.uniform(
+            faults.lose_after_s, faults.lose_within_s, round(faults.lose_fraction * n)
+        ).tolist()
     )
     retire_pending = faults.retire_stations > 0
     struck = _FaultLog()
@@ -170,7 +173,9 @@ def simulate(
                 engine.on_lost(uav, t)
                 struck.lost.append(uav)
                 struck.times.append(t)
-        due = engine.settled if faults.retire_at_s is None else t >= faults.retire_at_s
+        # "Deployed": the cover objective met (spares may still be landing, or never park).
+        deployed = engine.cover_time is not None
+        due = deployed if faults.retire_at_s is None else t >= faults.retire_at_s
         if retire_pending and due:
             retire_pending = False
             serving = [s.uav for s in engine.stations]

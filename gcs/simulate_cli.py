@@ -53,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS|deployed",
         type=_retire_time,
         default=None,
-        help="when to retire them: a simulated time, or 'deployed' (default: once settled)",
+        help="when: a simulated time, or 'deployed' (default: once the cover is complete)",
     )
     faults.add_argument(
         "--lose-fraction",
@@ -67,7 +67,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         type=float,
         default=60.0,
-        help="loss times are uniform on (0, SECONDS] of simulated time (default 60)",
+        help="loss times are uniform on (--lose-after, SECONDS] of simulated time (default 60)",
+    )
+    faults.add_argument(
+        "--lose-after",
+        metavar="SECONDS",
+        type=float,
+        default=0.0,
+        help="no vehicle is lost before this simulated time (default 0)",
     )
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
     parser.add_argument(
@@ -106,7 +113,9 @@ def _retire_time(text: str) -> float | None:
 def _faults(args: argparse.Namespace):
     from .simulate import Faults
 
-    return Faults(args.retire_stations, args.retire_at, args.lose_fraction, args.lose_within)
+    return Faults(
+        args.retire_stations, args.retire_at, args.lose_fraction, args.lose_within, args.lose_after
+    )
 
 
 def _seed_range(text: str) -> list[int]:
