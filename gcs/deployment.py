@@ -80,6 +80,7 @@ AIRBORNE = (*FLYING, Phase.LANDING, Phase.HOME_LANDING)
 GOAL_SEEKING = (Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
 _AIRBORNE, _FLYING = in_phases(*AIRBORNE), in_phases(*FLYING)
 _GOAL_SEEKING = in_phases(*GOAL_SEEKING)
+_HOME_BOUND = in_phases(Phase.HOME_LANDING, Phase.PARKED)
 _HEADING_FOR_GOAL = in_phases(Phase.TRANSIT, Phase.RETURN)
 _ASSIGNABLE = in_phases(Phase.EXPLORE, Phase.RETURN)
 _DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
@@ -404,7 +405,8 @@ class DeploymentEngine:
             self._drop_station(uav)
             if self.phase[uav] is not Phase.LOST:
                 self._relaunch(uav)
-        for uav in np.nonzero(self.code == CODE[Phase.PARKED])[0]:
+        # Spares parked or landing at home fly again: the repair plan may need every one.
+        for uav in np.nonzero(_HOME_BOUND[self.code])[0]:
             self._relaunch(int(uav))
         self._needs_plan = self._fault_replan = True
         self.plan_complete = False

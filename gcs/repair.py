@@ -9,10 +9,11 @@ must be reachable from it through stations that each see ≥ 3 already located o
 that cannot be reached have lost their localisability: they are retired too, and their vehicles
 fly again as spares.
 
-"Sees" is the planner's *support* (``Site.core``: within r_uwb − margins and in sight after both
-ends shift by the landing tolerance), judged on the ground station's belief map, never on
-ground truth. :func:`support_matrix`, :func:`located_order` and :func:`shortfall_reason`
-are pure; :func:`reorder_located` and :func:`shortfall` read the planner.
+"Sees" is what the landing rule counts when it lets a station land (``Site.flat``: the cell
+within r = r_uwb − los_margin along a clear sight line), judged on the ground station's belief
+map, never on ground truth: re-judging the chain applies the landing rule again.
+:func:`sight_matrix`, :func:`located_order` and :func:`shortfall_reason` are pure;
+:func:`reorder_located` and :func:`shortfall` read the planner.
 """
 
 from __future__ import annotations
@@ -24,35 +25,33 @@ from .landing import ANY_STATUS, REQUIRED_VIEWS, Site, SiteStatus, StationPlanne
 LOCATED = (SiteStatus.COMMITTED, SiteStatus.REGISTERED)  # told to land, or landed
 
 
-def support_matrix(sites: list[Site], cells: np.ndarray) -> np.ndarray:
-    """(K, K) bool: ``[i, j]`` when station j supports station i (i's cell in j's core).
+def sight_matrix(sites: list[Site], cells: np.ndarray) -> np.ndarray:
+    """(K, K) bool: ``[i, j]`` when station j sees station i (i's cell in j's view).
 
     ``cells`` (K,) are the flat padded cells of the stations, in the order of ``sites``.
     """
     k = len(sites)
-    supports = np.zeros((k, k), dtype=bool)
+    sees = np.zeros((k, k), dtype=bool)
     for j, site in enumerate(sites):
-        supports[:, j] = np.isin(cells, site.core)
-    np.fill_diagonal(supports, False)
-    return supports
+        sees[:, j] = np.isin(cells, site.flat)
+    np.fill_diagonal(sees, False)
+    return sees
 
 
-def located_order(
-    supports: np.ndarray, required: int = REQUIRED_VIEWS
-) -> tuple[list[int], list[int]]:
+def located_order(sees: np.ndarray, required: int = REQUIRED_VIEWS) -> tuple[list[int], list[int]]:
     """A landing order of stations 0..K−1 (given in landing order) in which each station after
     the first three sees ≥ ``required`` earlier ones, and the stations no such order reaches.
 
     The base is stations 0, 1, 2. Stations are added in rounds, each round every station that
     sees ``required`` located ones, in their old order: the largest located set, since
-    locating a station never takes support from another.
+    locating a station never takes sight from another. ``sees[i, j]``: station j sees i.
     """
-    k = len(supports)
+    k = len(sees)
     located = np.zeros(k, dtype=bool)
     located[: min(3, k)] = True
     order = list(range(min(3, k)))
     while True:
-        seen = supports[:, located].sum(axis=1)
+        seen = sees[:, located].sum(axis=1)
         joining = np.nonzero(~located & (seen >= required))[0]
         if joining.size == 0:
             break
@@ -95,7 +94,7 @@ def reorder_located(
         return [], []
     cells = planner.belief.cells_of(np.array([s.position for s in sites]))
     flat = cells[:, 0] * planner.belief.shape[1] + cells[:, 1]
-    kept, lost = located_order(support_matrix(sites, flat))
+    kept, lost = located_order(sight_matrix(sites, flat))
     return [sites[k].uav for k in kept], [sites[k].uav for k in lost]
 
 
