@@ -43,6 +43,9 @@ WALL_COST, WALL_COST_RANGE_M = 3.0, 1.5  # moves next to a wall cost up to 4× t
 IDLE_REACH_M = 15.0  # UAVs without a target of their own go no farther for work than this
 KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED = 4.0, 0.6  # oncoming UAVs this close: sidestep, m/s
 STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a new path
+# A lost vehicle is still in the air for a while (hovering, or a failsafe landing from takeoff
+# altitude): the others brake for it, at the position it is reported at, this long.
+LOST_OBSTACLE_S = 10.0
 # A plan is spread over ticks: a 78-site plan at once is a half-second tick, and a live fleet flies
 # on stale setpoints meanwhile. A step (a pick, VIEW_BATCH candidates ranked, PATHS_PER_STEP
 # path fields) costs a few ms on the paper floor, 20 ms at most.
@@ -278,6 +281,7 @@ class DeploymentEngine:
         self.repair_sites: set[int] = set()  # sites of plans a fault called for
         self._fault_replan = self._plan_is_repair = False
         self._plans_finished = 0
+        self._lost_since: dict[int, float] = {}  # UAV → when it was lost
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -371,6 +375,7 @@ class DeploymentEngine:
             self._release_site(uav)
             self._fault_replan = True
         self._enter(uav, Phase.LOST)
+        self._lost_since[uav] = t
         self.log(t, "uav_lost", uav)
         if site is not None and site.status is SiteStatus.COMMITTED:
             # Told to land but never confirmed: no station, and later ones may rely on it.
@@ -484,17 +489,22 @@ class DeploymentEngine:
             np.hypot(*(positions[airborne] - self.goal[airborne]).T) < FINAL_APPROACH_M
         )
         p = self.params
+        # Vehicles lost lately may still be in the air: neighbours that do not give way.
+        ghosts = self._recently_lost(t)
+        near = np.concatenate([airborne, ghosts])
+        unsteered = np.zeros(len(ghosts), dtype=bool)
         # Half the acceleration for the goal, half kept for the braking filter's corrections;
         # the braking filter comes last, so nothing added after it can bring two UAVs closer
         # than they can brake.
         v = law.interaction_step(
-            positions[airborne],
-            velocities[airborne],
-            goal,
-            flying,
-            self.obstacle_points[airborne],
-            self.obstacle_valid[airborne],
-            ~arriving,
+            positions[near],
+            velocities[near],
+            np.concatenate([goal, np.zeros((len(ghosts), 2))]),
+            np.concatenate([flying, unsteered]),
+            self.obstacle_points[near],
+            self.obstacle_valid[near]
+            & np.concatenate([np.ones(len(airborne), bool), unsteered])[:, None],
+            np.concatenate([~arriving, unsteered]),
             p.repulsion,
             p.alignment,
             p.shill,
@@ -504,11 +514,20 @@ class DeploymentEngine:
             dt,
             KEEP_RIGHT_REACH_M,
             KEEP_RIGHT_SPEED,
-        )
+        )[: len(airborne)]
         commands.velocity[airborne[flying]] = v[flying]
         commands.velocity[airborne[~flying]] = 0.0
         self._transitions(t, positions, velocities, commands)
         return commands
+
+    def _recently_lost(self, t: float) -> np.ndarray:
+        """UAVs lost less than LOST_OBSTACLE_S ago (and not regained)."""
+        recent = [
+            u
+            for u, since in self._lost_since.items()
+            if t - since < LOST_OBSTACLE_S and self.phase[u] is Phase.LOST
+        ]
+        return np.array(recent, dtype=np.intp)
 
     def _start(self, t: float, positions: np.ndarray, commands: Commands) -> None:
         """The first three UAVs become stations where they are: the surveyed start box."""
@@ -820,14 +839,17 @@ class DeploymentEngine:
         if self.exploration_done and self._needs_plan and self._planning is None:
             self._needs_plan = False
             self._plan_step_count = self._plan_ticks = 0
-            self._planning = self._plan_steps(
-                reachable & self._landable, reachable & self._cramped, len(self._available()), t
-            )
             # A fault before the first plan leaves nothing to repair: that plan is the first.
             self._plan_is_repair = self._fault_replan and self._plans_finished > 0
             self._fault_replan = False
             if self._plan_is_repair:
+                # Spares that landed since the fault fly again: the repair may need them.
+                for uav in np.nonzero(_HOME_BOUND[self.code])[0]:
+                    self._relaunch(int(uav))
                 self.log(t, "repair_plan", vehicles=len(self._available()))
+            self._planning = self._plan_steps(
+                reachable & self._landable, reachable & self._cramped, len(self._available()), t
+            )
         outstanding = any(s.status is not SiteStatus.REGISTERED for s in self.planner.sites)
         idle = self._planning is None and not self._needs_plan
         if (
