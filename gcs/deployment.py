@@ -878,8 +878,9 @@ class DeploymentEngine:
         # changed by the field steps, else traced again there.
         early: dict[int, tuple[PathGraph, Future[np.ndarray]]] = {}
         # A repair lands no station it cannot locate: the cover falls short instead.
+        repairing = self._repairing or self._plan_is_repair
         planning = self.planner.plan(
-            allowed, cramped, max_sites, t, REQUIRED_VIEWS if self._repairing else 0
+            allowed, cramped, max_sites, t, REQUIRED_VIEWS if repairing else 0
         )
         while True:
             try:
