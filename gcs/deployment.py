@@ -341,7 +341,9 @@ class DeploymentEngine:
         phase = self.phase[uav]
         if phase is Phase.LANDING:
             site = self.site_of[uav]
-            self.planner.place(site, position, SiteStatus.REGISTERED)
+            # One that lost its earlier stations on the way down is not located by landing.
+            landed = SiteStatus.UNLOCATED if site.status is SiteStatus.UNLOCATED else None
+            self.planner.place(site, position, landed or SiteStatus.REGISTERED)
             self._enter(uav, Phase.STATION)
             self.log(t, "station_registered", uav, site=site.index, position=_floats(position))
         elif phase is Phase.HOME_LANDING:
@@ -384,14 +386,17 @@ class DeploymentEngine:
     def retire_stations(self, uavs: list[int], t: float, reason: str) -> list[int]:
         """Base stations (by UAV) that stopped serving: UWB silence, a fault, a critical
         battery, a vehicle that moved. Their cells and the chain of located stations are
-        judged again on the belief map; stations no longer located are retired too (their
-        vehicles fly again), parked spares are re-launched, and the planner repairs the cover
-        with localisable sites only. Returns the UAVs retired as unlocalisable.
+        judged again on the belief map; stations no longer located wait on the ground,
+        unlocated, the spares are re-launched, and the planner repairs the cover with
+        localisable sites only. Once the repair has landed, the unlocated stations it locates
+        again serve again; the others are retired and fly as spares for a further repair.
+        Returns the UAVs left unlocated.
         """
         retiring = [
             u
             for u in uavs
-            if self.site_of[u] is not None and self.site_of[u].status in repair.LOCATED
+            if self.site_of[u] is not None
+            and self.site_of[u].status in (*repair.LOCATED, SiteStatus.UNLOCATED)
         ]
         for uav in retiring:
             self._enter(uav, Phase.RETIRED)
@@ -399,17 +404,18 @@ class DeploymentEngine:
         return self._retire(retiring, t, reason)
 
     def _retire(self, uavs: list[int], t: float, reason: str) -> list[int]:
-        """Remove the stations of ``uavs`` and those that are then no longer located; re-launch
-        the latter and the parked spares; plan the repair."""
+        """Remove the stations of ``uavs``; those then no longer located wait, unlocated, for
+        the repair to locate them again; re-launch the spares; plan the repair."""
         for uav in uavs:
             self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
             self._drop_station(uav)
-        unlocated = self._reorder_located()
+        located, unlocated = repair.reorder_located(self.planner, self.landing_order)
+        self.landing_order = located + [u for u in self.landing_order if u in unlocated]
         for uav in unlocated:
-            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
-            self._drop_station(uav)
-            if self.phase[uav] is not Phase.LOST:
-                self._relaunch(uav)
+            # It still covers (it has not moved), but no one may be located from it.
+            self.site_of[uav].status = SiteStatus.UNLOCATED
+            self.log(t, "station_unlocated", uav, site=self.site_of[uav].index)
+        self.planner.sites_changed()
         # Spares parked or landing at home fly again: the repair plan may need every one.
         for uav in np.nonzero(_HOME_BOUND[self.code])[0]:
             self._relaunch(int(uav))
@@ -432,10 +438,45 @@ class DeploymentEngine:
         self.fields.drop(uav)
         self._take_off_pending.append(uav)
 
-    def _reorder_located(self) -> list[int]:
-        """Make the landing order valid for the stations left; the UAVs it cannot reach."""
-        self.landing_order, lost = repair.reorder_located(self.planner, self.landing_order)
-        return lost
+    def _fly_unreachable(self, t: float) -> None:
+        """Unlocated stations that this repair's sites will not locate, even if every one
+        lands where planned, fly again now, for the next plan, instead of after the repair."""
+        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
+            return
+        hoped = (*repair.LOCATED, SiteStatus.PLANNED, SiteStatus.UNLOCATED)
+        _, lost = repair.reorder_located(self.planner, self.landing_order, hoped)
+        for uav in lost:
+            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
+            self._drop_station(uav)
+            if self.phase[uav] is not Phase.LOST:
+                self._relaunch(uav)
+        if lost:
+            self.planner.sites_changed()
+            self._needs_plan = self._fault_replan = True
+
+    def _locate_again(self, t: float) -> bool:
+        """Once the repair has landed: unlocated stations that now see 3 located ones are
+        located again (the landing order runs through the repair's stations to them); the
+        rest are retired and their vehicles fly again. True if a repair must follow."""
+        waiting = (*repair.LOCATED, SiteStatus.UNLOCATED)
+        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
+            return False
+        located, lost = repair.reorder_located(self.planner, self.landing_order, waiting)
+        self.landing_order = located
+        for uav in located:
+            if self.site_of[uav].status is SiteStatus.UNLOCATED:
+                self.site_of[uav].status = SiteStatus.REGISTERED
+                self.log(t, "station_located_again", uav, site=self.site_of[uav].index)
+        for uav in lost:
+            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
+            self._drop_station(uav)
+            if self.phase[uav] is not Phase.LOST:
+                self._relaunch(uav)
+        self.planner.sites_changed()
+        if lost:
+            self._needs_plan = self._fault_replan = True
+            self.plan_complete = False
+        return bool(lost)
 
     def cover_shortfall(self) -> dict[str, int]:
         """Cells the registered stations leave short of 3-LOS on the belief map, how many more
@@ -850,7 +891,8 @@ class DeploymentEngine:
             self._planning = self._plan_steps(
                 reachable & self._landable, reachable & self._cramped, len(self._available()), t
             )
-        outstanding = any(s.status is not SiteStatus.REGISTERED for s in self.planner.sites)
+        served = (SiteStatus.REGISTERED, SiteStatus.UNLOCATED)
+        outstanding = any(s.status not in served for s in self.planner.sites)
         idle = self._planning is None and not self._needs_plan
         if (
             self.plan_complete
@@ -859,6 +901,7 @@ class DeploymentEngine:
             and self.cover_time is None
             and self.exploration_done
             and self.planner.sites
+            and not self._locate_again(t)
         ):
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
@@ -917,6 +960,8 @@ class DeploymentEngine:
                 self._planning = None
                 self._plans_finished += 1
                 self._assign(t, positions, finished.value)
+                if self._plan_is_repair:
+                    self._fly_unreachable(t)
                 if not self.plan_complete:
                     self.plan_complete = True
                     self.log(

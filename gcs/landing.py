@@ -49,6 +49,9 @@ class SiteStatus(Enum):
     PLANNED = "planned"  # a UAV is flying there
     COMMITTED = "committed"  # the UAV has been told to land there
     REGISTERED = "registered"  # landed, confirmed, a base station
+    # Landed, but after a station loss it no longer sees 3 located ones: it covers, it supports
+    # no one, and it waits to be located again from the repair's stations (gcs.repair).
+    UNLOCATED = "unlocated"
 
 
 ANY_STATUS = tuple(SiteStatus)
@@ -184,6 +187,10 @@ class StationPlanner:
         site.position = np.asarray(position, float).copy()
         site.status = status
         ((site.flat, site.core),) = self.station_views(site.position)
+
+    def sites_changed(self) -> None:
+        """A site's status was set in place: the cached counts are stale."""
+        self._counts.clear()
 
     def remove_site(self, site: Site) -> None:
         self._counts.clear()

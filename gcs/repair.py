@@ -85,11 +85,18 @@ def _count(n: int, noun: str) -> str:
 
 
 def reorder_located(
-    planner: StationPlanner, landing_order: list[int]
+    planner: StationPlanner,
+    landing_order: list[int],
+    statuses: tuple[SiteStatus, ...] = LOCATED,
 ) -> tuple[list[int], list[int]]:
-    """The located stations' UAVs in a valid landing order, and those no order reaches."""
+    """The UAVs of the stations with ``statuses`` in a valid landing order, and those no order
+    reaches (planned sites count as landed where planned)."""
     rank = {uav: k for k, uav in enumerate(landing_order)}
-    sites = sorted((s for s in planner.sites if s.status in LOCATED), key=lambda s: rank[s.uav])
+    # Sites not landed yet (planned) come after every landed one, in plan order.
+    sites = sorted(
+        (s for s in planner.sites if s.status in statuses),
+        key=lambda s: rank.get(s.uav, len(rank) + s.index),
+    )
     if not sites:
         return [], []
     cells = planner.belief.cells_of(np.array([s.position for s in sites]))

@@ -313,6 +313,7 @@ def _fault_summary(
         "cover_restored": restored,
         "time_to_restore_s": since,
         "stations_retired": len(struck.retired),
+        "stations_unlocated": sum(e.kind == "station_unlocated" for e in engine.events),
         "stations_unlocalisable": sum(e.kind == "station_unlocalisable" for e in engine.events),
         "vehicles_lost": len(struck.lost),
         "repair_stations": sum(s.index in engine.repair_sites for s in engine.stations),

@@ -16,6 +16,7 @@ FAULT_KEYS = {
     "cover_restored",
     "time_to_restore_s",
     "stations_retired",
+    "stations_unlocated",
     "stations_unlocalisable",
     "vehicles_lost",
     "repair_stations",
