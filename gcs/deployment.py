@@ -13,8 +13,9 @@ Each UAV goes through these phases (docs/deployment.md)::
        └──────────────► RETURN ──► HOME_LANDING ──► PARKED   (spare, once the plan is complete)
 
 A station retired (:meth:`DeploymentEngine.retire_stations`) is RETIRED; stations that lost
-their localisability with it, and the parked spares, take off and EXPLORE again, and the
-planner repairs the cover with localisable sites only (:mod:`gcs.repair`).
+their localisability with it wait unlocated, the spares take off and EXPLORE again, and the
+planner repairs the cover with localisable sites only; unlocated stations the repair cannot
+locate again take off too, for another repair (:mod:`gcs.repair`).
 """
 
 from __future__ import annotations

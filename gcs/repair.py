@@ -6,8 +6,8 @@ A base station is *located* when it ranges in line of sight to ≥ 3 stations lo
 (UWB silence, a fault, a critical battery, a vehicle that moved) the chain is judged again on
 what remains: the first three survivors in landing order are the base, and every other survivor
 must be reachable from it through stations that each see ≥ 3 already located ones. Survivors
-that cannot be reached have lost their localisability: they are retired too, and their vehicles
-fly again as spares.
+that cannot be reached have lost their localisability: they wait on the ground, unlocated, for
+the repair's stations to locate them again; those it cannot are retired and fly as spares.
 
 "Sees" is what the landing rule counts when it lets a station land (``Site.flat``: the cell
 within r = r_uwb − los_margin along a clear sight line), judged on the ground station's belief

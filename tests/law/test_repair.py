@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 
 from gcs import metrics, repair
+from gcs.landing import SiteStatus
 from gcs.simulate import Faults, simulate
 from sim_vehicle.world import load_world
 from tests.util import module_command, subprocess_env
@@ -64,6 +65,7 @@ def test_retired_stations_are_repaired_with_a_localisable_order():
     assert repaired and all(s.support_needed == 3 for s in repaired)
     _, unlocated = repair.reorder_located(engine.planner, engine.landing_order)
     assert unlocated == []
+    assert all(s.status is SiteStatus.REGISTERED for s in engine.planner.sites)
     # … and in truth: each station after the first three ranges to ≥ 3 earlier ones in LOS.
     views = metrics.localisable_chain(world, result.base_stations, world.spec.uwb.los_range_m)
     assert min(views[3:]) >= 3
