@@ -24,15 +24,16 @@ import math
 from collections.abc import Generator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
-from . import kernels, law, repair
+from . import kernels, law
 from .belief import BeliefMap, PathGraph
 from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+from .phases import AIRBORNE, CODE, FLYING, GOAL_SEEKING, Phase, in_phases
+from .repair import HOME_BOUND, StationRepair
 from .scenario import Mission
 from .visibility import DiscStencil
 
@@ -55,36 +56,8 @@ PATHS_PER_STEP = 3
 _FIELD_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="site fields")
 
 
-class Phase(Enum):
-    EXPLORE = "explore"
-    TRANSIT = "transit"
-    WAIT = "wait"
-    LANDING = "landing"
-    STATION = "station"
-    RETURN = "return"
-    HOME_LANDING = "home_landing"
-    PARKED = "parked"
-    LOST = "lost"
-    RETIRED = "retired"  # a base station that stopped serving, and its vehicle
-
-
-CODE = {phase: code for code, phase in enumerate(Phase)}
-
-
-def in_phases(*phases: Phase) -> np.ndarray:
-    """A table by phase code: ``in_phases(...)[engine.code]`` tests every UAV at once."""
-    table = np.zeros(len(Phase), dtype=bool)
-    table[[CODE[p] for p in phases]] = True
-    return table
-
-
-FLYING = (Phase.EXPLORE, Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
-_GONE = (Phase.STATION, Phase.LOST, Phase.RETIRED)  # vehicles no plan can use
-AIRBORNE = (*FLYING, Phase.LANDING, Phase.HOME_LANDING)
-GOAL_SEEKING = (Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
 _AIRBORNE, _FLYING = in_phases(*AIRBORNE), in_phases(*FLYING)
 _GOAL_SEEKING = in_phases(*GOAL_SEEKING)
-_HOME_BOUND = in_phases(Phase.HOME_LANDING, Phase.PARKED)
 _HEADING_FOR_GOAL = in_phases(Phase.TRANSIT, Phase.RETURN)
 _ASSIGNABLE = in_phases(Phase.EXPLORE, Phase.RETURN)
 _DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
@@ -198,7 +171,7 @@ class Event:
     detail: dict
 
 
-class DeploymentEngine:
+class DeploymentEngine(StationRepair):
     """Runs the deployment for UAVs 0..N−1 that start at ``positions`` (N, 2)."""
 
     def __init__(self, mission: Mission, positions: np.ndarray) -> None:
@@ -383,111 +356,6 @@ class DeploymentEngine:
         if site is not None and site.status is SiteStatus.COMMITTED:
             # Told to land but never confirmed: no station, and later ones may rely on it.
             self._retire([uav], t, "lost before landing confirmed")
-
-    def retire_stations(self, uavs: list[int], t: float, reason: str) -> list[int]:
-        """Base stations (by UAV) that stopped serving: UWB silence, a fault, a critical
-        battery, a vehicle that moved. Their cells and the chain of located stations are
-        judged again on the belief map; stations no longer located wait on the ground,
-        unlocated, the spares are re-launched, and the planner repairs the cover with
-        localisable sites only. Once the repair has landed, the unlocated stations it locates
-        again serve again; the others are retired and fly as spares for a further repair.
-        Returns the UAVs left unlocated.
-        """
-        retiring = [
-            u
-            for u in uavs
-            if self.site_of[u] is not None
-            and self.site_of[u].status in (*repair.LOCATED, SiteStatus.UNLOCATED)
-        ]
-        for uav in retiring:
-            self._enter(uav, Phase.RETIRED)
-        self._repairing = True
-        return self._retire(retiring, t, reason)
-
-    def _retire(self, uavs: list[int], t: float, reason: str) -> list[int]:
-        """Remove the stations of ``uavs``; those then no longer located wait, unlocated, for
-        the repair to locate them again; re-launch the spares; plan the repair."""
-        for uav in uavs:
-            self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
-            self._drop_station(uav)
-        located, unlocated = repair.reorder_located(self.planner, self.landing_order)
-        self.landing_order = located + [u for u in self.landing_order if u in unlocated]
-        for uav in unlocated:
-            # It still covers (it has not moved), but no one may be located from it.
-            self.site_of[uav].status = SiteStatus.UNLOCATED
-            self.log(t, "station_unlocated", uav, site=self.site_of[uav].index)
-        self.planner.sites_changed()
-        # Spares parked or landing at home fly again: the repair plan may need every one.
-        for uav in np.nonzero(_HOME_BOUND[self.code])[0]:
-            self._relaunch(int(uav))
-        self._needs_plan = self._fault_replan = True
-        self.plan_complete = False
-        self.cover_time = None
-        return unlocated
-
-    def _drop_station(self, uav: int) -> None:
-        self.planner.remove_site(self.site_of[uav])
-        self.site_of[uav] = None
-        self.stations_retired.append(uav)
-        if uav in self.landing_order:
-            self.landing_order.remove(uav)
-
-    def _relaunch(self, uav: int) -> None:
-        """A landed vehicle takes off again, a spare for the repair plan."""
-        self._enter(uav, Phase.EXPLORE)
-        self.goal[uav] = np.nan
-        self.fields.drop(uav)
-        self._take_off_pending.append(uav)
-
-    def _fly_unreachable(self, t: float) -> None:
-        """Unlocated stations that this repair's sites will not locate, even if every one
-        lands where planned, fly again now, for the next plan, instead of after the repair."""
-        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
-            return
-        hoped = (*repair.LOCATED, SiteStatus.PLANNED, SiteStatus.UNLOCATED)
-        _, lost = repair.reorder_located(self.planner, self.landing_order, hoped)
-        for uav in lost:
-            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
-            self._drop_station(uav)
-            if self.phase[uav] is not Phase.LOST:
-                self._relaunch(uav)
-        if lost:
-            self.planner.sites_changed()
-            self._needs_plan = self._fault_replan = True
-
-    def _locate_again(self, t: float) -> bool:
-        """Once the repair has landed: unlocated stations that now see 3 located ones are
-        located again (the landing order runs through the repair's stations to them); the
-        rest are retired and their vehicles fly again. True if a repair must follow."""
-        waiting = (*repair.LOCATED, SiteStatus.UNLOCATED)
-        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
-            return False
-        located, lost = repair.reorder_located(self.planner, self.landing_order, waiting)
-        self.landing_order = located
-        for uav in located:
-            if self.site_of[uav].status is SiteStatus.UNLOCATED:
-                self.site_of[uav].status = SiteStatus.REGISTERED
-                self.log(t, "station_located_again", uav, site=self.site_of[uav].index)
-        for uav in lost:
-            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
-            self._drop_station(uav)
-            if self.phase[uav] is not Phase.LOST:
-                self._relaunch(uav)
-        self.planner.sites_changed()
-        if lost:
-            self._needs_plan = self._fault_replan = True
-            self.plan_complete = False
-        return bool(lost)
-
-    def cover_shortfall(self) -> dict[str, int]:
-        """Cells the registered stations leave short of 3-LOS on the belief map, how many more
-        localisable stations would cover them, and the vehicles left (call after the run)."""
-        reachable = self._reachable_cache
-        gone = np.isin(self.code, [CODE[p] for p in _GONE])
-        return {
-            **repair.shortfall(self.planner, reachable & self._landable, reachable & self._cramped),
-            "vehicles_left": int(np.count_nonzero(~gone)),
-        }
 
     # ----- the tick --------------------------------------------------------------------------
     def step(self, t: float, positions: np.ndarray, velocities: np.ndarray, dt: float) -> Commands:
@@ -886,7 +754,7 @@ class DeploymentEngine:
             self._fault_replan = False
             if self._plan_is_repair:
                 # Spares that landed since the fault fly again: the repair may need them.
-                for uav in np.nonzero(_HOME_BOUND[self.code])[0]:
+                for uav in np.nonzero(HOME_BOUND[self.code])[0]:
                     self._relaunch(int(uav))
                 self.log(t, "repair_plan", vehicles=len(self._available()))
             self._planning = self._plan_steps(

@@ -13,7 +13,8 @@ the repair's stations to locate them again; those it cannot are retired and fly 
 within r = r_uwb − los_margin along a clear sight line), judged on the ground station's belief
 map, never on ground truth: re-judging the chain applies the landing rule again.
 :func:`sight_matrix`, :func:`located_order` and :func:`shortfall_reason` are pure;
-:func:`reorder_located` and :func:`shortfall` read the planner.
+:func:`reorder_located` and :func:`shortfall` read the planner; :class:`StationRepair` is the
+engine's side of it (retiring stations, re-launching vehicles, locating stations again).
 """
 
 from __future__ import annotations
@@ -21,8 +22,11 @@ from __future__ import annotations
 import numpy as np
 
 from .landing import ANY_STATUS, REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+from .phases import CODE, Phase, in_phases
 
 LOCATED = (SiteStatus.COMMITTED, SiteStatus.REGISTERED)  # told to land, or landed
+_GONE = (Phase.STATION, Phase.LOST, Phase.RETIRED)  # vehicles no plan can use
+HOME_BOUND = in_phases(Phase.HOME_LANDING, Phase.PARKED)  # spares landing or landed
 
 
 def sight_matrix(sites: list[Site], cells: np.ndarray) -> np.ndarray:
@@ -134,3 +138,113 @@ def shortfall(planner: StationPlanner, allowed: np.ndarray, cramped: np.ndarray)
         "stations_needed": needed,
         "cells_unreachable": int(np.count_nonzero(still)),
     }
+
+
+class StationRepair:
+    """The station loss and repair half of :class:`gcs.deployment.DeploymentEngine`, a mixin
+    on the engine's planner, phases and landing order."""
+
+    def retire_stations(self, uavs: list[int], t: float, reason: str) -> list[int]:
+        """Base stations (by UAV) that stopped serving: UWB silence, a fault, a critical
+        battery, a vehicle that moved. Their cells and the chain of located stations are
+        judged again on the belief map; stations no longer located wait on the ground,
+        unlocated, the spares are re-launched, and the planner repairs the cover with
+        localisable sites only. Once the repair has landed, the unlocated stations it locates
+        again serve again; the others are retired and fly as spares for a further repair.
+        Returns the UAVs left unlocated.
+        """
+        retiring = [
+            u
+            for u in uavs
+            if self.site_of[u] is not None
+            and self.site_of[u].status in (*LOCATED, SiteStatus.UNLOCATED)
+        ]
+        for uav in retiring:
+            self._enter(uav, Phase.RETIRED)
+        self._repairing = True
+        return self._retire(retiring, t, reason)
+
+    def _retire(self, uavs: list[int], t: float, reason: str) -> list[int]:
+        """Remove the stations of ``uavs``; those then no longer located wait, unlocated, for
+        the repair to locate them again; re-launch the spares; plan the repair."""
+        for uav in uavs:
+            self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
+            self._drop_station(uav)
+        located, unlocated = reorder_located(self.planner, self.landing_order)
+        self.landing_order = located + [u for u in self.landing_order if u in unlocated]
+        for uav in unlocated:
+            # It still covers (it has not moved), but no one may be located from it.
+            self.site_of[uav].status = SiteStatus.UNLOCATED
+            self.log(t, "station_unlocated", uav, site=self.site_of[uav].index)
+        self.planner.sites_changed()
+        # Spares parked or landing at home fly again: the repair plan may need every one.
+        for uav in np.nonzero(HOME_BOUND[self.code])[0]:
+            self._relaunch(int(uav))
+        self._needs_plan = self._fault_replan = True
+        self.plan_complete = False
+        self.cover_time = None
+        return unlocated
+
+    def _drop_station(self, uav: int) -> None:
+        self.planner.remove_site(self.site_of[uav])
+        self.site_of[uav] = None
+        self.stations_retired.append(uav)
+        if uav in self.landing_order:
+            self.landing_order.remove(uav)
+
+    def _relaunch(self, uav: int) -> None:
+        """A landed vehicle takes off again, a spare for the repair plan."""
+        self._enter(uav, Phase.EXPLORE)
+        self.goal[uav] = np.nan
+        self.fields.drop(uav)
+        self._take_off_pending.append(uav)
+
+    def _fly_unreachable(self, t: float) -> None:
+        """Unlocated stations that this repair's sites will not locate, even if every one
+        lands where planned, fly again now, for the next plan, instead of after the repair."""
+        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
+            return
+        hoped = (*LOCATED, SiteStatus.PLANNED, SiteStatus.UNLOCATED)
+        _, lost = reorder_located(self.planner, self.landing_order, hoped)
+        for uav in lost:
+            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
+            self._drop_station(uav)
+            if self.phase[uav] is not Phase.LOST:
+                self._relaunch(uav)
+        if lost:
+            self.planner.sites_changed()
+            self._needs_plan = self._fault_replan = True
+
+    def _locate_again(self, t: float) -> bool:
+        """Once the repair has landed: unlocated stations that now see 3 located ones are
+        located again (the landing order runs through the repair's stations to them); the
+        rest are retired and their vehicles fly again. True if a repair must follow."""
+        waiting = (*LOCATED, SiteStatus.UNLOCATED)
+        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
+            return False
+        located, lost = reorder_located(self.planner, self.landing_order, waiting)
+        self.landing_order = located
+        for uav in located:
+            if self.site_of[uav].status is SiteStatus.UNLOCATED:
+                self.site_of[uav].status = SiteStatus.REGISTERED
+                self.log(t, "station_located_again", uav, site=self.site_of[uav].index)
+        for uav in lost:
+            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
+            self._drop_station(uav)
+            if self.phase[uav] is not Phase.LOST:
+                self._relaunch(uav)
+        self.planner.sites_changed()
+        if lost:
+            self._needs_plan = self._fault_replan = True
+            self.plan_complete = False
+        return bool(lost)
+
+    def cover_shortfall(self) -> dict[str, int]:
+        """Cells the registered stations leave short of 3-LOS on the belief map, how many more
+        localisable stations would cover them, and the vehicles left (call after the run)."""
+        reachable = self._reachable_cache
+        gone = np.isin(self.code, [CODE[p] for p in _GONE])
+        return {
+            **shortfall(self.planner, reachable & self._landable, reachable & self._cramped),
+            "vehicles_left": int(np.count_nonzero(~gone)),
+        }
