@@ -829,8 +829,6 @@ class DeploymentEngine(StationRepair):
                 self._planning = None
                 self._plans_finished += 1
                 self._assign(t, positions, finished.value)
-                if self._plan_is_repair:
-                    self._fly_unreachable(t)
                 if not self.plan_complete:
                     self.plan_complete = True
                     self.log(

@@ -199,22 +199,6 @@ class StationRepair:
         self.fields.drop(uav)
         self._take_off_pending.append(uav)
 
-    def _fly_unreachable(self, t: float) -> None:
-        """Unlocated stations that this repair's sites will not locate, even if every one
-        lands where planned, fly again now, for the next plan, instead of after the repair."""
-        if not any(s.status is SiteStatus.UNLOCATED for s in self.planner.sites):
-            return
-        hoped = (*LOCATED, SiteStatus.PLANNED, SiteStatus.UNLOCATED)
-        _, lost = reorder_located(self.planner, self.landing_order, hoped)
-        for uav in lost:
-            self.log(t, "station_unlocalisable", uav, site=self.site_of[uav].index)
-            self._drop_station(uav)
-            if self.phase[uav] is not Phase.LOST:
-                self._relaunch(uav)
-        if lost:
-            self.planner.sites_changed()
-            self._needs_plan = self._fault_replan = True
-
     def _locate_again(self, t: float) -> bool:
         """Once the repair has landed: unlocated stations that now see 3 located ones are
         located again (the landing order runs through the repair's stations to them); the
