@@ -255,6 +255,9 @@ class DeploymentEngine(StationRepair):
         self.repair_sites: set[int] = set()  # sites of plans a fault called for
         self._fault_replan = self._plan_is_repair = False
         self._plans_finished = 0
+        # After any fault every plan is localisable-only: a fleet short of vehicles would
+        # otherwise step the support down and land stations that cannot be located.
+        self._faulted = False
         self._lost_since: dict[int, float] = {}  # UAV → when it was lost
 
     # ----- setup -----------------------------------------------------------------------------
@@ -352,6 +355,7 @@ class DeploymentEngine(StationRepair):
             self._fault_replan = True
         self._enter(uav, Phase.LOST)
         self._lost_since[uav] = t
+        self._faulted = True
         self.log(t, "uav_lost", uav)
         if site is not None and site.status is SiteStatus.COMMITTED:
             # Told to land but never confirmed: no station, and later ones may rely on it.
@@ -790,7 +794,7 @@ class DeploymentEngine(StationRepair):
         # changed by the field steps, else traced again there.
         early: dict[int, tuple[PathGraph, Future[np.ndarray]]] = {}
         # A repair lands no station it cannot locate: the cover falls short instead.
-        repairing = self._repairing or self._plan_is_repair
+        repairing = self._repairing or self._plan_is_repair or self._faulted
         planning = self.planner.plan(
             allowed, cramped, max_sites, t, REQUIRED_VIEWS if repairing else 0
         )

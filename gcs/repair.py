@@ -167,6 +167,7 @@ class StationRepair:
     def _retire(self, uavs: list[int], t: float, reason: str) -> list[int]:
         """Remove the stations of ``uavs``; those then no longer located wait, unlocated, for
         the repair to locate them again; re-launch the spares; plan the repair."""
+        self._faulted = True
         for uav in uavs:
             self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
             self._drop_station(uav)
