@@ -31,7 +31,7 @@ from scipy.optimize import linear_sum_assignment
 
 from . import kernels, law
 from .belief import BeliefMap, PathGraph
-from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+from .landing import ANY_STATUS, REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
 from .phases import AIRBORNE, CODE, FLYING, GOAL_SEEKING, Phase, in_phases
 from .repair import HOME_BOUND, StationRepair
 from .scenario import Mission
@@ -258,6 +258,8 @@ class DeploymentEngine(StationRepair):
         # After any fault every plan is localisable-only: a fleet short of vehicles would
         # otherwise step the support down and land stations that cannot be located.
         self._faulted = False
+        self._base_short = False  # fewer than three surveyed stations: see _replace_base
+        self._new_support = False  # a station registered since the last plan started
         self._lost_since: dict[int, float] = {}  # UAV → when it was lost
 
     # ----- setup -----------------------------------------------------------------------------
@@ -323,6 +325,7 @@ class DeploymentEngine(StationRepair):
             self.planner.place(site, position, landed or SiteStatus.REGISTERED)
             self._enter(uav, Phase.STATION)
             self.log(t, "station_registered", uav, site=site.index, position=_floats(position))
+            self._new_support = True
         elif phase is Phase.HOME_LANDING:
             self._enter(uav, Phase.PARKED)
             self.log(t, "spare_parked", uav, position=_floats(position))
@@ -371,6 +374,8 @@ class DeploymentEngine(StationRepair):
             commands.take_off, self._take_off_pending = self._take_off_pending, []
         if not self._started:
             self._start(t, positions, commands)
+        if self._base_short:
+            self._replace_base(t, positions, commands)
         if t - self._last_refresh >= self.params.map_refresh_s:
             self._refresh(t, positions)
         elif self._planning is not None:  # not on top of a refresh: keep every tick short
@@ -451,6 +456,28 @@ class DeploymentEngine(StationRepair):
             site.uav = uav
             self.site_of[uav] = site
             self._land(t, uav, commands, first_three=True)
+
+    def _replace_base(self, t: float, positions: np.ndarray, commands: Commands) -> None:
+        """Fewer than three stations are left to locate the others from (one of the first
+        three was lost before it landed): the explorer nearest the start box's centre, inside
+        it, lands where it is, a surveyed station too."""
+        located = sum(
+            s.status in (SiteStatus.COMMITTED, SiteStatus.REGISTERED) for s in self.planner.sites
+        )
+        (x0, y0), (x1, y1) = self.mission.start_box
+        explorers = np.nonzero(self.code == CODE[Phase.EXPLORE])[0]
+        x, y = positions[explorers].T
+        inside = explorers[(x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1)]
+        if located >= 3 or inside.size == 0:
+            self._base_short = located < 3  # none in the box yet: try again next tick
+            return
+        centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+        uav = int(inside[np.argmin(np.hypot(*(positions[inside] - centre).T))])
+        site = self.planner.add_site(positions[uav], SiteStatus.COMMITTED, t)
+        site.uav = uav
+        self.site_of[uav] = site
+        self._land(t, uav, commands, first_three=True, replacing=True)
+        self._base_short = located + 1 < 3
 
     def _sense(
         self,
@@ -755,6 +782,7 @@ class DeploymentEngine(StationRepair):
             self._plan_step_count = self._plan_ticks = 0
             # A fault before the first plan leaves nothing to repair: that plan is the first.
             self._plan_is_repair = self._fault_replan and self._plans_finished > 0
+            self._new_support = False
             self._fault_replan = False
             if self._plan_is_repair:
                 # Spares that landed since the fault fly again: the repair may need them.
@@ -775,9 +803,22 @@ class DeploymentEngine(StationRepair):
             and self.exploration_done
             and self.planner.sites
             and not self._locate_again(t)
+            and not self._plan_again_with_new_support(t)
         ):
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
+
+    def _plan_again_with_new_support(self, t: float) -> bool:
+        """After a fault, cover still short when everything has landed: a plan made while its
+        supporters were in the air found no localisable site, so plan again from what has
+        landed since (once per new landing: it ends when a plan finds nothing)."""
+        if not (self._faulted and self._new_support):
+            return False
+        if not self.planner.demand(self.planner.count(ANY_STATUS)).any():
+            return False
+        self._needs_plan = self._fault_replan = True
+        self.plan_complete = False
+        return True
 
     def _plan_steps(
         self, allowed: np.ndarray, cramped: np.ndarray, max_sites: int, t: float

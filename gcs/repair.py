@@ -171,6 +171,9 @@ class StationRepair:
         for uav in uavs:
             self.log(t, "station_retired", uav, site=self.site_of[uav].index, reason=reason)
             self._drop_station(uav)
+        if sum(s.status in LOCATED for s in self.planner.sites) < 3:
+            # A surveyed station was lost before it landed: another takes its place.
+            self._base_short = True
         located, unlocated = reorder_located(self.planner, self.landing_order)
         self.landing_order = located + [u for u in self.landing_order if u in unlocated]
         for uav in unlocated:
