@@ -31,7 +31,7 @@ from scipy.optimize import linear_sum_assignment
 
 from . import kernels, law
 from .belief import BeliefMap, PathGraph
-from .landing import ANY_STATUS, REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
 from .phases import AIRBORNE, CODE, FLYING, GOAL_SEEKING, Phase, in_phases
 from .repair import HOME_BOUND, StationRepair
 from .scenario import Mission
@@ -457,28 +457,6 @@ class DeploymentEngine(StationRepair):
             self.site_of[uav] = site
             self._land(t, uav, commands, first_three=True)
 
-    def _replace_base(self, t: float, positions: np.ndarray, commands: Commands) -> None:
-        """Fewer than three stations are left to locate the others from (one of the first
-        three was lost before it landed): the explorer nearest the start box's centre, inside
-        it, lands where it is, a surveyed station too."""
-        located = sum(
-            s.status in (SiteStatus.COMMITTED, SiteStatus.REGISTERED) for s in self.planner.sites
-        )
-        (x0, y0), (x1, y1) = self.mission.start_box
-        explorers = np.nonzero(self.code == CODE[Phase.EXPLORE])[0]
-        x, y = positions[explorers].T
-        inside = explorers[(x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1)]
-        if located >= 3 or inside.size == 0:
-            self._base_short = located < 3  # none in the box yet: try again next tick
-            return
-        centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-        uav = int(inside[np.argmin(np.hypot(*(positions[inside] - centre).T))])
-        site = self.planner.add_site(positions[uav], SiteStatus.COMMITTED, t)
-        site.uav = uav
-        self.site_of[uav] = site
-        self._land(t, uav, commands, first_three=True, replacing=True)
-        self._base_short = located + 1 < 3
-
     def _sense(
         self,
         airborne: np.ndarray,
@@ -807,18 +785,6 @@ class DeploymentEngine(StationRepair):
         ):
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
-
-    def _plan_again_with_new_support(self, t: float) -> bool:
-        """After a fault, cover still short when everything has landed: a plan made while its
-        supporters were in the air found no localisable site, so plan again from what has
-        landed since (once per new landing: it ends when a plan finds nothing)."""
-        if not (self._faulted and self._new_support):
-            return False
-        if not self.planner.demand(self.planner.count(ANY_STATUS)).any():
-            return False
-        self._needs_plan = self._fault_replan = True
-        self.plan_complete = False
-        return True
 
     def _plan_steps(
         self, allowed: np.ndarray, cramped: np.ndarray, max_sites: int, t: float
