@@ -11,6 +11,11 @@ Each UAV goes through these phases (docs/deployment.md)::
     EXPLORE ──► TRANSIT ──► WAIT ──► LANDING ──► STATION
        │  (site assigned)   (at site)  (3 earlier stations committed)
        └──────────────► RETURN ──► HOME_LANDING ──► PARKED   (spare, once the plan is complete)
+
+A station retired (:meth:`DeploymentEngine.retire_stations`) is RETIRED; stations that lost
+their localisability with it wait unlocated, the spares take off and EXPLORE again, and the
+planner repairs the cover with localisable sites only; unlocated stations the repair cannot
+locate again take off too, for another repair (:mod:`gcs.repair`).
 """
 
 from __future__ import annotations
@@ -19,7 +24,6 @@ import math
 from collections.abc import Generator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 from scipy import ndimage
@@ -28,6 +32,8 @@ from scipy.optimize import linear_sum_assignment
 from . import kernels, law
 from .belief import BeliefMap, PathGraph
 from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
+from .phases import AIRBORNE, CODE, FLYING, GOAL_SEEKING, Phase, in_phases
+from .repair import HOME_BOUND, StationRepair
 from .scenario import Mission
 from .visibility import DiscStencil
 
@@ -39,6 +45,9 @@ WALL_COST, WALL_COST_RANGE_M = 3.0, 1.5  # moves next to a wall cost up to 4× t
 IDLE_REACH_M = 15.0  # UAVs without a target of their own go no farther for work than this
 KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED = 4.0, 0.6  # oncoming UAVs this close: sidestep, m/s
 STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a new path
+# A lost vehicle is still in the air for a while (hovering, or a failsafe landing from takeoff
+# altitude): the others brake for it, at the position it is reported at, this long.
+LOST_OBSTACLE_S = 10.0
 # A plan is spread over ticks: a 78-site plan at once is a half-second tick, and a live fleet flies
 # on stale setpoints meanwhile. A step (a pick, VIEW_BATCH candidates ranked, PATHS_PER_STEP
 # path fields) costs a few ms on the paper floor, 20 ms at most.
@@ -47,36 +56,11 @@ PATHS_PER_STEP = 3
 _FIELD_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="site fields")
 
 
-class Phase(Enum):
-    EXPLORE = "explore"
-    TRANSIT = "transit"
-    WAIT = "wait"
-    LANDING = "landing"
-    STATION = "station"
-    RETURN = "return"
-    HOME_LANDING = "home_landing"
-    PARKED = "parked"
-    LOST = "lost"
-
-
-CODE = {phase: code for code, phase in enumerate(Phase)}
-
-
-def in_phases(*phases: Phase) -> np.ndarray:
-    """A table by phase code: ``in_phases(...)[engine.code]`` tests every UAV at once."""
-    table = np.zeros(len(Phase), dtype=bool)
-    table[[CODE[p] for p in phases]] = True
-    return table
-
-
-FLYING = (Phase.EXPLORE, Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
-AIRBORNE = (*FLYING, Phase.LANDING, Phase.HOME_LANDING)
-GOAL_SEEKING = (Phase.TRANSIT, Phase.WAIT, Phase.RETURN)
 _AIRBORNE, _FLYING = in_phases(*AIRBORNE), in_phases(*FLYING)
 _GOAL_SEEKING = in_phases(*GOAL_SEEKING)
 _HEADING_FOR_GOAL = in_phases(Phase.TRANSIT, Phase.RETURN)
 _ASSIGNABLE = in_phases(Phase.EXPLORE, Phase.RETURN)
-_DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST)
+_DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
 
 
 class FieldStack:
@@ -168,6 +152,7 @@ class Commands:
 
     velocity: np.ndarray  # (N, 2) m/s in the scenario frame; NaN where the engine does not steer
     land: list[int] = field(default_factory=list)  # UAV indices to land now
+    take_off: list[int] = field(default_factory=list)  # landed UAVs to fly again (a repair)
 
 
 @dataclass
@@ -186,7 +171,7 @@ class Event:
     detail: dict
 
 
-class DeploymentEngine:
+class DeploymentEngine(StationRepair):
     """Runs the deployment for UAVs 0..N−1 that start at ``positions`` (N, 2)."""
 
     def __init__(self, mission: Mission, positions: np.ndarray) -> None:
@@ -264,6 +249,18 @@ class DeploymentEngine:
         self._returning_since: dict[int, float] = {}  # spare → when it was sent home
         self._regained_spare = False  # a UAV came back to EXPLORE (see on_regained)
         self._spares_home_requested = False  # see request_spares_home
+        self._take_off_pending: list[int] = []  # landed UAVs to re-launch at the next tick
+        self._repairing = False  # plans after a retirement: localisable sites only
+        self.stations_retired: list[int] = []  # UAVs whose stations were retired, any reason
+        self.repair_sites: set[int] = set()  # sites of plans a fault called for
+        self._fault_replan = self._plan_is_repair = False
+        self._plans_finished = 0
+        # After any fault every plan is localisable-only: a fleet short of vehicles would
+        # otherwise step the support down and land stations that cannot be located.
+        self._faulted = False
+        self._base_short = False  # fewer than three surveyed stations: see _replace_base
+        self._new_support = False  # a station registered since the last plan started
+        self._lost_since: dict[int, float] = {}  # UAV → when it was lost
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -323,9 +320,12 @@ class DeploymentEngine:
         phase = self.phase[uav]
         if phase is Phase.LANDING:
             site = self.site_of[uav]
-            self.planner.place(site, position, SiteStatus.REGISTERED)
+            # One that lost its earlier stations on the way down is not located by landing.
+            landed = SiteStatus.UNLOCATED if site.status is SiteStatus.UNLOCATED else None
+            self.planner.place(site, position, landed or SiteStatus.REGISTERED)
             self._enter(uav, Phase.STATION)
             self.log(t, "station_registered", uav, site=site.index, position=_floats(position))
+            self._new_support = True
         elif phase is Phase.HOME_LANDING:
             self._enter(uav, Phase.PARKED)
             self.log(t, "spare_parked", uav, position=_floats(position))
@@ -355,8 +355,14 @@ class DeploymentEngine:
         site = self.site_of[uav]
         if site is not None and site.status is SiteStatus.PLANNED:
             self._release_site(uav)
+            self._fault_replan = True
         self._enter(uav, Phase.LOST)
+        self._lost_since[uav] = t
+        self._faulted = True
         self.log(t, "uav_lost", uav)
+        if site is not None and site.status is SiteStatus.COMMITTED:
+            # Told to land but never confirmed: no station, and later ones may rely on it.
+            self._retire([uav], t, "lost before landing confirmed")
 
     # ----- the tick --------------------------------------------------------------------------
     def step(self, t: float, positions: np.ndarray, velocities: np.ndarray, dt: float) -> Commands:
@@ -364,8 +370,12 @@ class DeploymentEngine:
         positions = np.asarray(positions, float)
         velocities = np.asarray(velocities, float)
         commands = Commands(np.full((self.n, 2), np.nan))
+        if self._take_off_pending:
+            commands.take_off, self._take_off_pending = self._take_off_pending, []
         if not self._started:
             self._start(t, positions, commands)
+        if self._base_short:
+            self._replace_base(t, positions, commands)
         if t - self._last_refresh >= self.params.map_refresh_s:
             self._refresh(t, positions)
         elif self._planning is not None:  # not on top of a refresh: keep every tick short
@@ -398,17 +408,22 @@ class DeploymentEngine:
             np.hypot(*(positions[airborne] - self.goal[airborne]).T) < FINAL_APPROACH_M
         )
         p = self.params
+        # Vehicles lost lately may still be in the air: neighbours that do not give way.
+        ghosts = self._recently_lost(t)
+        near = np.concatenate([airborne, ghosts])
+        unsteered = np.zeros(len(ghosts), dtype=bool)
         # Half the acceleration for the goal, half kept for the braking filter's corrections;
         # the braking filter comes last, so nothing added after it can bring two UAVs closer
         # than they can brake.
         v = law.interaction_step(
-            positions[airborne],
-            velocities[airborne],
-            goal,
-            flying,
-            self.obstacle_points[airborne],
-            self.obstacle_valid[airborne],
-            ~arriving,
+            positions[near],
+            velocities[near],
+            np.concatenate([goal, np.zeros((len(ghosts), 2))]),
+            np.concatenate([flying, unsteered]),
+            self.obstacle_points[near],
+            self.obstacle_valid[near]
+            & np.concatenate([np.ones(len(airborne), bool), unsteered])[:, None],
+            np.concatenate([~arriving, unsteered]),
             p.repulsion,
             p.alignment,
             p.shill,
@@ -418,11 +433,20 @@ class DeploymentEngine:
             dt,
             KEEP_RIGHT_REACH_M,
             KEEP_RIGHT_SPEED,
-        )
+        )[: len(airborne)]
         commands.velocity[airborne[flying]] = v[flying]
         commands.velocity[airborne[~flying]] = 0.0
         self._transitions(t, positions, velocities, commands)
         return commands
+
+    def _recently_lost(self, t: float) -> np.ndarray:
+        """UAVs lost less than LOST_OBSTACLE_S ago (and not regained)."""
+        recent = [
+            u
+            for u, since in self._lost_since.items()
+            if t - since < LOST_OBSTACLE_S and self.phase[u] is Phase.LOST
+        ]
+        return np.array(recent, dtype=np.intp)
 
     def _start(self, t: float, positions: np.ndarray, commands: Commands) -> None:
         """The first three UAVs become stations where they are: the surveyed start box."""
@@ -734,10 +758,20 @@ class DeploymentEngine:
         if self.exploration_done and self._needs_plan and self._planning is None:
             self._needs_plan = False
             self._plan_step_count = self._plan_ticks = 0
+            # A fault before the first plan leaves nothing to repair: that plan is the first.
+            self._plan_is_repair = self._fault_replan and self._plans_finished > 0
+            self._new_support = False
+            self._fault_replan = False
+            if self._plan_is_repair:
+                # Spares that landed since the fault fly again: the repair may need them.
+                for uav in np.nonzero(HOME_BOUND[self.code])[0]:
+                    self._relaunch(int(uav))
+                self.log(t, "repair_plan", vehicles=len(self._available()))
             self._planning = self._plan_steps(
                 reachable & self._landable, reachable & self._cramped, len(self._available()), t
             )
-        outstanding = any(s.status is not SiteStatus.REGISTERED for s in self.planner.sites)
+        served = (SiteStatus.REGISTERED, SiteStatus.UNLOCATED)
+        outstanding = any(s.status not in served for s in self.planner.sites)
         idle = self._planning is None and not self._needs_plan
         if (
             self.plan_complete
@@ -746,6 +780,8 @@ class DeploymentEngine:
             and self.cover_time is None
             and self.exploration_done
             and self.planner.sites
+            and not self._locate_again(t)
+            and not self._plan_again_with_new_support(t)
         ):
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
@@ -764,7 +800,11 @@ class DeploymentEngine:
         # law ticks on (the Dijkstra kernel releases the GIL); it is used if the map has not
         # changed by the field steps, else traced again there.
         early: dict[int, tuple[PathGraph, Future[np.ndarray]]] = {}
-        planning = self.planner.plan(allowed, cramped, max_sites, t)
+        # A repair lands no station it cannot locate: the cover falls short instead.
+        repairing = self._repairing or self._plan_is_repair or self._faulted
+        planning = self.planner.plan(
+            allowed, cramped, max_sites, t, REQUIRED_VIEWS if repairing else 0
+        )
         while True:
             try:
                 picked = next(planning)
@@ -798,6 +838,7 @@ class DeploymentEngine:
                 next(self._planning)
             except StopIteration as finished:
                 self._planning = None
+                self._plans_finished += 1
                 self._assign(t, positions, finished.value)
                 if not self.plan_complete:
                     self.plan_complete = True
@@ -835,6 +876,8 @@ class DeploymentEngine:
                 continue
             uav = int(explorers[given[k]])
             site.uav = uav
+            if self._plan_is_repair:
+                self.repair_sites.add(site.index)
             self.site_of[uav] = site
             self.goal[uav] = site.position
             self.fields.set(uav, fields[k])
