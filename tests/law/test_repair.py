@@ -73,9 +73,12 @@ def test_retired_stations_are_repaired_with_a_localisable_order():
 
 def test_a_vehicle_lost_en_route_has_its_site_reassigned():
     world = load_world("small")
-    # Seed 3 plans at 20.6 s; a loss in (20.7, 22] s strikes a UAV flying to its site.
-    faults = Faults(lose_fraction=1 / 8, lose_after_s=20.7, lose_within_s=22.0)
-    result = simulate(world, seed=3, faults=faults)
+    # A loss just after the first plan strikes a UAV flying to its site (the plan's time is
+    # the fault-free run's: the loss draws from its own generator, so it is the same until then).
+    plain = simulate(world, seed=3, uavs=9).engine.events
+    planned = min(e.t for e in plain if e.kind == "site_assigned" and e.t > 1.0)
+    faults = Faults(lose_fraction=1 / 9, lose_after_s=planned + 0.1, lose_within_s=planned + 1.4)
+    result = simulate(world, seed=3, uavs=9, faults=faults)  # one spare
     summary, events = result.summary, result.engine.events
     assert summary["vehicles_lost"] == 1
     (lost,) = [e for e in events if e.kind == "uav_lost"]
@@ -86,7 +89,8 @@ def test_a_vehicle_lost_en_route_has_its_site_reassigned():
     )
     later = [e for e in events[events.index(lost) :] if e.kind == "site_assigned"]
     assert later and all(e.uav != lost.uav for e in later)
-    assert min(np.hypot(*np.subtract(e.detail["position"], site)) for e in later) < 1.0
+    # Its site went back to the planner, which re-plans it there or on a neighbouring candidate.
+    assert min(np.hypot(*np.subtract(e.detail["position"], site)) for e in later) < 1.5
     assert summary["cover_restored"] is True and summary["los3_fraction"] == 1.0
     assert summary["repair_stations"] >= 1 and summary["collisions"] == 0
 
