@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 import shapely
-from scipy.ndimage import label
+from scipy.ndimage import binary_dilation, label
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -182,8 +182,9 @@ class BeliefMap:
         if count == 0:
             return unknown
         sizes = np.bincount(pockets.ravel(), minlength=count + 1)
-        # A pocket touching the outside or the grid's edge is not enclosed.
-        open_ids = np.unique(pockets[_dilate(~self.inside) | _edge(pockets.shape)])
+        # A pocket touching the outside (or the grid's edge: border_value) is not enclosed.
+        touching = binary_dilation(~self.inside, structure=np.ones((3, 3)), border_value=1)
+        open_ids = np.unique(pockets[touching])
         small = sizes * self.resolution**2 <= ENCLOSED_POCKET_M2
         small[0] = False
         small[open_ids] = False
@@ -451,19 +452,3 @@ def descend(fields: np.ndarray, layers: np.ndarray, cells: np.ndarray, steps: in
         fields, np.ascontiguousarray(layers, dtype=np.int64),
         np.ascontiguousarray(cells, dtype=np.int64), steps, _NEIGHBOURS,
     )  # fmt: skip
-
-
-def _dilate(mask: np.ndarray) -> np.ndarray:
-    """``mask`` grown by one cell in each of the 8 directions."""
-    grown = mask.copy()
-    padded = np.pad(mask, 1)
-    h, w = mask.shape
-    for dr, dc in _NEIGHBOURS:
-        grown |= padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-    return grown
-
-
-def _edge(shape: tuple[int, int]) -> np.ndarray:
-    edge = np.zeros(shape, dtype=bool)
-    edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
-    return edge

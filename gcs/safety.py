@@ -21,6 +21,7 @@ No I/O and no clock here: arrays in, arrays out.
 from __future__ import annotations
 
 import numpy as np
+import shapely
 
 from . import law
 from .scenario import Mission
@@ -29,26 +30,17 @@ OBSTACLE_GROUPS = 8  # nearest obstacle point per 45° arc of each scan, as the 
 
 
 def outline_nearest(
-    positions: np.ndarray, outline: np.ndarray
+    positions: np.ndarray, outline: shapely.Polygon
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The nearest point (M, 2) of the closed polygon ``outline`` (E, 2) to each position, its
-    distance (M,), and whether the position lies inside (M,) (even-odd rule)."""
-    a = outline
-    b = np.roll(outline, -1, axis=0)
-    edge = b - a  # (E, 2)
-    rel = positions[:, None, :] - a[None, :, :]  # (M, E, 2)
-    length2 = np.maximum(np.einsum("ij,ij->i", edge, edge), 1e-12)
-    t = np.clip(np.einsum("mej,ej->me", rel, edge) / length2, 0.0, 1.0)
-    foot = a[None] + t[..., None] * edge[None]
-    gap = np.hypot(*(positions[:, None, :] - foot).transpose(2, 0, 1))
-    nearest = np.argmin(gap, axis=1)
-    rows = np.arange(len(positions))
-    x, y = positions[:, 0:1], positions[:, 1:2]
-    crosses = (a[None, :, 1] > y) != (b[None, :, 1] > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = a[None, :, 0] + (y - a[None, :, 1]) * edge[None, :, 0] / edge[None, :, 1]
-    inside = (crosses & (x < x_cross)).sum(axis=1) % 2 == 1
-    return foot[rows, nearest], gap[rows, nearest], inside
+    """The nearest point (M, 2) of ``outline``'s boundary to each position, its distance (M,),
+    and whether the position lies inside it or on its boundary (M,)."""
+    points = shapely.points(positions)
+    ring = outline.exterior
+    foot = shapely.get_coordinates(
+        shapely.line_interpolate_point(ring, shapely.line_locate_point(ring, points))
+    )
+    gap = np.hypot(*(positions - foot).T)
+    return foot, gap, shapely.intersects_xy(outline, positions[:, 0], positions[:, 1])
 
 
 class SetpointSafety:
@@ -56,7 +48,8 @@ class SetpointSafety:
 
     def __init__(self, mission: Mission, uavs: int, hold_s: float, lag_s: float = 0.0) -> None:
         self.braking = mission.law.braking
-        self.outline = np.asarray(mission.area, dtype=float)
+        self.outline = shapely.Polygon(mission.area)
+        shapely.prepare(self.outline)
         self.v_max = mission.vehicle.v_max_m_s
         self.max_range_m = mission.sensor.max_range_m
         self.stale_s = hold_s

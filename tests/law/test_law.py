@@ -631,7 +631,7 @@ def test_the_floor_outline_is_a_wall_and_a_uav_outside_it_is_sent_back_in():
     positions = np.array([[19.0, 10.0], [20.3, 3.0], [10.0, 10.0]])
     safety.observe(np.arange(3), positions, ranges)
 
-    foot, gap, inside = outline_nearest(positions, np.asarray(mission.area, float))
+    foot, gap, inside = outline_nearest(positions, safety.outline)
     assert inside.tolist() == [True, False, True]
     assert gap == pytest.approx([1.0, 0.3, 10.0])
     assert foot[1] == pytest.approx([20.0, 3.0])
