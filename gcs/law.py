@@ -403,6 +403,7 @@ def braking_filter(
     v_max: float,
     candidates: np.ndarray | None = None,
     hold_s: float | np.ndarray = 0.0,
+    measured: np.ndarray | None = None,
 ) -> np.ndarray:
     """Cap every closing speed at what the braking curve allows (a safety filter).
 
@@ -416,6 +417,20 @@ def braking_filter(
     flown unchanged that long before the next one can brake it. ``hold_s`` may be one value
     per UAV (N,): a vehicle that follows its commands late holds them longer; a pair takes
     the longer hold of its two.
+
+    Two pairs the commands alone misjudge:
+
+    * Closer than r_sep, the cap continues the held curve's linear part below zero,
+      (r − r_sep)·p / (1 + p·h): an opening speed, so a pair that got too close separates
+      (as :func:`push_out_of_margin` does at walls).
+    * With ``measured`` velocities m (N, 2), a vehicle that has not yet picked up its command
+      (a take-off transition, a late autopilot: PX4 SIH's lead vehicle flew 0.34 m/s of a
+      0.87 m/s command away from its follower) closes faster than its command says. The cap
+      of each pair is lowered by the shortfall of both in opening it,
+
+          cap ← cap − max(0, (m_i − v_i)·n) − max(0, (v_j − m_j)·n)
+
+      with v the desired commands.
     """
     v = desired.copy()
     a, p = params.accel_m_s2, params.gain_per_s
@@ -429,7 +444,15 @@ def braking_filter(
     n = positions[j] - positions[i]
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
-    cap = held_braking_curve(r - params.uav_separation_m, a, p, np.maximum(hold[i], hold[j]))
+    pair_hold = np.maximum(hold[i], hold[j])
+    gap = r - params.uav_separation_m
+    cap = np.where(
+        gap < 0, gap * p / (1.0 + p * pair_hold), held_braking_curve(gap, a, p, pair_hold)
+    )
+    if measured is not None:
+        lag_i = np.einsum("pk,pk->p", measured[i] - desired[i], n)
+        lag_j = np.einsum("pk,pk->p", desired[j] - measured[j], n)
+        cap = cap - np.maximum(lag_i, 0.0) - np.maximum(lag_j, 0.0)
     both = steered[i] & steered[j]
     share_i = np.where(both, 0.5, np.where(steered[i], 1.0, 0.0))
     share_j = np.where(both, 0.5, np.where(steered[j], 1.0, 0.0))
@@ -440,8 +463,9 @@ def braking_filter(
     walls = obstacle_valid & steered[:, None]
     # Crowds and walls couple the constraints: relax them all together until none is broken.
     kernels.relax_closing_speeds(
-        v, i, j, n, cap, share_i, share_j, unit, wall_cap, walls, BRAKING_ITERATIONS
-    )
+        v, i, j, n, np.ascontiguousarray(cap), share_i, share_j, unit, wall_cap, walls,
+        BRAKING_ITERATIONS,
+    )  # fmt: skip
     return v
 
 

@@ -887,12 +887,17 @@ class Supervisor:
         velocity = np.zeros((len(slots), 2))
         velocity[: len(steered)] = desired
         velocity[len(steered) :] = np.array([s.velocity[:2] for s in others]).reshape(-1, 2)
+        measured = np.array([s.velocity[:2] for s in slots]).reshape(-1, 2)
         is_steered = np.arange(len(slots)) < len(steered)
-        known = np.isfinite(positions).all(axis=1) & np.isfinite(velocity).all(axis=1)
+        known = (
+            np.isfinite(positions).all(axis=1)
+            & np.isfinite(velocity).all(axis=1)
+            & np.isfinite(measured).all(axis=1)
+        )
         safe = np.zeros_like(velocity)  # no position: hover
         safe[known] = self.safety.filter(
             np.array([s.uav for s in slots])[known], positions[known], velocity[known],
-            is_steered[known],
+            is_steered[known], measured[known],
         )  # fmt: skip
         self._identify_response(steered, known[: len(steered)], safe[: len(steered)])
         climb = self.mission.vehicle.climb_rate_m_s

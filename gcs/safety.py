@@ -73,14 +73,20 @@ class SetpointSafety:
         self.hold_s = self.stale_s + np.where(np.isfinite(lags), lags, self.assumed_lag_s)
 
     def filter(
-        self, uavs: np.ndarray, positions: np.ndarray, desired: np.ndarray, steered: np.ndarray
+        self,
+        uavs: np.ndarray,
+        positions: np.ndarray,
+        desired: np.ndarray,
+        steered: np.ndarray,
+        measured: np.ndarray,
     ) -> np.ndarray:
         """Safe horizontal velocities (M, 2) for UAVs ``uavs`` at ``positions`` (M, 2): out of
         any obstacle's clearance it crept into (``law.push_out_of_margin``), then braked.
 
         ``desired`` (M, 2) is the command of the ``steered`` UAVs and the measured velocity of
         the others (airborne, not steered: landing, lost); only steered UAVs are slowed, and
-        only they keep clear of walls.
+        only they keep clear of walls. ``measured`` (M, 2) are the velocities every UAV
+        reported: one that lags its command closes faster than the command says.
         """
         uavs = np.asarray(uavs, dtype=np.intp)
         positions = np.ascontiguousarray(positions, dtype=float)
@@ -110,13 +116,15 @@ class SetpointSafety:
             self.braking,
             self.v_max,
             hold_s=hold,
+            measured=np.ascontiguousarray(measured, dtype=float),
         )
 
     def warm_up(self) -> None:
         """Load the compiled kernels now, not at the first setpoint tick."""
         positions = np.array([[0.0, 0.0], [1.0, 0.0]])
         uavs = np.zeros(2, dtype=np.intp)
-        self.filter(uavs, positions, np.array([[1.0, 0.0], [0.0, 0.0]]), np.ones(2, bool))
+        desired = np.array([[1.0, 0.0], [0.0, 0.0]])
+        self.filter(uavs, positions, desired, np.ones(2, bool), desired)
         sectors = 8
         law.nearest_obstacle_points(
             positions[:1], np.full((1, sectors), self.max_range_m), self.max_range_m

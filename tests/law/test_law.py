@@ -186,7 +186,7 @@ def test_setpoint_safety_slows_closing_uavs_and_a_uav_heading_for_a_wall():
     safety.observe(np.array([2]), np.array([[10.0, 10.0]]), ranges)
     positions = np.array([[0.0, 0.0], [2.0, 0.0], [10.0, 10.0]])
     desired = np.array([[2.5, 0.0], [-2.5, 0.0], [2.5, 0.0]])  # 0 and 1 head at each other
-    v = safety.filter(np.arange(3), positions, desired, np.ones(3, bool))
+    v = safety.filter(np.arange(3), positions, desired, np.ones(3, bool), desired)
     closing = v[0, 0] - v[1, 0]
     cap = float(law.held_braking_curve(2.0 - b.uav_separation_m, b.accel_m_s2, b.gain_per_s, hold))
     assert closing == pytest.approx(cap, abs=1e-6)
@@ -196,8 +196,40 @@ def test_setpoint_safety_slows_closing_uavs_and_a_uav_heading_for_a_wall():
     )
     assert v[2, 0] == pytest.approx(wall, abs=1e-6)
     # A UAV not steered (landing) is not slowed: the steered one takes the whole cut.
-    v = safety.filter(np.arange(2), positions[:2], desired[:2], np.array([True, False]))
+    steered = np.array([True, False])
+    v = safety.filter(np.arange(2), positions[:2], desired[:2], steered, desired[:2])
     assert v[1, 0] == -2.5 and v[0, 0] - v[1, 0] == pytest.approx(cap, abs=1e-6)
+
+
+def test_a_lagging_lead_slows_its_follower_and_a_pair_too_close_separates():
+    """PX4 SIH, just after take-off: the lead flew 0.34 m/s of a 0.87 m/s command away from
+    its follower, whose cap assumed the command, and the two came within 0.11 m."""
+    from gcs.safety import SetpointSafety
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")
+    b = mission.law.braking
+    a, p, hold = b.accel_m_s2, b.gain_per_s, 1.25
+    safety = SetpointSafety(mission, 2, hold)
+    positions = np.array([[8.0, 10.0], [9.5, 10.0]])  # 0 follows 1 east, 1.5 m behind
+    desired = np.array([[1.5, 0.0], [0.87, 0.0]])  # the follower (0) gains on the lead (1)
+    cap = float(law.held_braking_curve(1.5 - b.uav_separation_m, a, p, hold))
+    v = safety.filter(np.arange(2), positions, desired, np.ones(2, bool), desired)
+    assert v[0, 0] - v[1, 0] == pytest.approx(cap, abs=1e-6)  # the commands' own cap
+    measured = np.array([[0.9, 0.0], [0.34, 0.0]])  # the lead has not picked its command up
+    v = safety.filter(np.arange(2), positions, desired, np.ones(2, bool), measured)
+    assert v[0, 0] - v[1, 0] == pytest.approx(cap - (0.87 - 0.34), abs=1e-6)
+    # A follower already faster than its command counts its excess too.
+    fast = np.array([[1.8, 0.0], [0.87, 0.0]])
+    v = safety.filter(np.arange(2), positions, desired, np.ones(2, bool), fast)
+    assert v[0, 0] - v[1, 0] == pytest.approx(cap - 0.3, abs=1e-6)
+    # Closer than the separation, hovering: pushed apart along the line, the cut shared.
+    close = np.array([[8.0, 10.0], [8.5, 10.0]])
+    still = np.zeros((2, 2))
+    v = safety.filter(np.arange(2), close, still, np.ones(2, bool), still)
+    opening = (b.uav_separation_m - 0.5) * p / (1 + p * hold)
+    assert v[1, 0] - v[0, 0] == pytest.approx(opening, abs=1e-6)
+    assert v[0, 0] == pytest.approx(-v[1, 0]) and v[:, 1] == pytest.approx([0.0, 0.0])
 
 
 def test_braking_curve_is_continuous_at_the_crossover():
@@ -603,14 +635,13 @@ def test_a_uav_that_crept_inside_the_clearance_is_pushed_back_out():
     ranges[1, sectors // 4] = 1.0  # and 1 m east of UAV 1: outside
     positions = np.array([[5.0, 5.0], [5.0, 15.0]])
     safety.observe(np.arange(2), positions, ranges)
-    v = safety.filter(np.arange(2), positions, np.zeros((2, 2)), np.ones(2, bool))
+    v = safety.filter(np.arange(2), positions, np.zeros((2, 2)), np.ones(2, bool), np.zeros((2, 2)))
     out = (b.obstacle_clearance_m - 0.2) * b.gain_per_s / (1 + b.gain_per_s * hold)
     assert v[0] == pytest.approx([-out, 0.0], abs=1e-6)  # west, away from it
     assert v[1] == pytest.approx([0.0, 0.0])
     # Told to go on east, it is still sent west; one told west keeps its command.
-    v = safety.filter(
-        np.arange(2), positions, np.array([[1.0, 0.0], [-1.0, 0.0]]), np.ones(2, bool)
-    )
+    told = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    v = safety.filter(np.arange(2), positions, told, np.ones(2, bool), told)
     assert v[0, 0] == pytest.approx(-out, abs=1e-6)
     assert v[1, 0] == -1.0
 
@@ -637,7 +668,7 @@ def test_the_floor_outline_is_a_wall_and_a_uav_outside_it_is_sent_back_in():
     assert foot[1] == pytest.approx([20.0, 3.0])
 
     east = np.array([[1.0, 0.0]] * 3)
-    v = safety.filter(np.arange(3), positions, east, np.ones(3, bool))
+    v = safety.filter(np.arange(3), positions, east, np.ones(3, bool), east)
     # No scan sees the east wall from UAV 0: the outline alone caps its closing speed there.
     cap = law.held_braking_curve(
         np.array([1.0 - b.obstacle_clearance_m]), b.accel_m_s2, b.gain_per_s, np.array([hold])
