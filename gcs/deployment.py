@@ -235,6 +235,7 @@ class DeploymentEngine(StationRepair):
         self.exploration_starved = False  # no UAV left flying before the floor was explored
         self.plan_complete = False
         self.cover_time: float | None = None
+        self.fleet_short = False  # the plan ran out of vehicles before the cover
         self._traversable = np.zeros(self.belief.shape, dtype=bool)
         self._graph: PathGraph | None = None
         self._last_refresh = -math.inf
@@ -783,6 +784,15 @@ class DeploymentEngine(StationRepair):
             and not self._locate_again(t)
             and not self._plan_again_with_new_support(t)
         ):
+            short = self.planner.short_of_vehicles_cells
+            if short:  # every vehicle is placed and the plan still wanted more: not covered
+                if not self.fleet_short:
+                    self.fleet_short = True
+                    self.log(
+                        t, "cover_short_of_vehicles", stations=len(self.planner.sites),
+                        cells_short=short,
+                    )  # fmt: skip
+                return
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
 
@@ -978,6 +988,11 @@ class DeploymentEngine(StationRepair):
         """Cover complete and every UAV is a station, parked or lost."""
         done = _DONE[self.code]
         return self.cover_time is not None and bool(done.all())
+
+    @property
+    def out_of_vehicles(self) -> bool:
+        """Every UAV is a station, parked or lost, and the plan wanted more for the cover."""
+        return self.fleet_short and self.cover_time is None and bool(_DONE[self.code].all())
 
 
 def _floats(values: np.ndarray) -> list[float]:

@@ -70,6 +70,7 @@ class TickOutput:
     step_s: float
     exploration_starved: bool = False
     belief: layers.BeliefSnapshot | None = None
+    short_of_vehicles: bool = False  # every vehicle placed, the plan wanted more
 
 
 class EngineWorker:
@@ -108,6 +109,7 @@ class EngineWorker:
             time.perf_counter() - start,
             e.exploration_starved,
             layers.snapshot(e, inp.t) if inp.want_map else None,
+            e.fleet_short,
         )
 
 

@@ -90,6 +90,9 @@ class StationPlanner:
             raise ValueError("belief map padding is smaller than the UWB stencil")
         self.lattice_step = max(1, round(candidate_spacing_m / belief.resolution))
         self.sites: list[Site] = []
+        # Cells the last plan left short of 3-LOS only for want of vehicles (it stopped at
+        # max_sites with a gaining site left): the fleet, not the floor, limits the cover.
+        self.short_of_vehicles_cells = 0
         self._numbers = itertools.count()
         self._counts: dict[tuple, np.ndarray] = {}
         self._offset_m = self.stencil.offsets[:, ::-1] * belief.resolution  # (S, 2) as (x, y)
@@ -260,6 +263,7 @@ class StationPlanner:
         REQUIRED_VIEWS: a station that cannot be located is no repair).
         """
         new: list[Site] = []
+        self.short_of_vehicles_cells = 0
         count = self.count(ANY_STATUS).copy()
         # Support comes from stations told to land, and from this plan's own earlier sites:
         # sites of an older plan still in the air may be given up, and must not be relied on.
@@ -296,7 +300,11 @@ class StationPlanner:
                 self._stamp_spacing(crowded, site.position, spacing)
                 yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
                 yield site
-            if len(new) >= max_sites or not flat_demand.any():
+            if len(new) >= max_sites and flat_demand.any():
+                if self._pick(pool, demand, flat_support, min_support) is not None:
+                    self.short_of_vehicles_cells = int(np.count_nonzero(flat_demand))
+                break
+            if not flat_demand.any():
                 break
         return new
 

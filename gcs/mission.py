@@ -1202,11 +1202,16 @@ class Supervisor:
             self.idle_since = t
         elif t - self.idle_since > IDLE_GRACE_S:  # the engine has had its refreshes: it's over
             lost = int(sum(p is Phase.LOST for p in out.phase))
-            reason = (
-                f"too many vehicles lost: {lost} lost before the floor was explored"
-                if out.exploration_starved
-                else f"no vehicle left to deploy ({lost} lost) before the cover objective"
-            )
+            if out.exploration_starved:
+                reason = f"too many vehicles lost: {lost} lost before the floor was explored"
+            elif out.short_of_vehicles:
+                reason = (
+                    f"fleet too small for the floor: all {len(out.stations)} stations landed "
+                    f"({lost} vehicles lost) and the plan needs more for 3-LOS cover "
+                    "(`gcs oracle --scenario S` bounds how many)"
+                )
+            else:
+                reason = f"no vehicle left to deploy ({lost} lost) before the cover objective"
         if reason is not None:
             self.log_event("gcs", "objective_failed", None, reason=reason)
             self.say(f"gcs run: {reason}; landing the fleet")
@@ -1465,6 +1470,7 @@ class Supervisor:
             "base_stations": len(stations),
             "uavs": len(self.uavs),
             "spares_parked": int(sum(p is Phase.PARKED for p in phases)),
+            "short_of_vehicles": bool(out.short_of_vehicles) if out else False,
             "collisions": self.statustext_collisions + int(flight["uav_contacts"]),
             "wall_collisions_reported": self.statustext_collisions,
             "uav_contacts": flight["uav_contacts"],

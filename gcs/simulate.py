@@ -247,7 +247,7 @@ def simulate(
             progress(t, spec.time_limit_s)
         if engine.cover_time is not None and cover_time is None:
             cover_time = engine.cover_time
-        if engine.settled and not retire_pending and not loss_times:
+        if (engine.settled or engine.out_of_vehicles) and not retire_pending and not loss_times:
             break
     snapshots.append(_snapshot(t, pos, engine))
     wall = time.perf_counter() - wall_start
@@ -268,6 +268,7 @@ def simulate(
         "base_stations": len(stations),
         "uavs": n,
         "spares_parked": int((engine.phase == Phase.PARKED).sum()),
+        "short_of_vehicles": engine.fleet_short,
         "collisions": collisions,
         "boundary_exits": boundary_exits,
         "min_uav_separation_m": round(min_sep, 3) if math.isfinite(min_sep) else None,

@@ -65,6 +65,29 @@ def test_demo_flies_reports_and_cleans_up(tmp_path: Path) -> None:
     assert processes_mentioning(str(out)) == []
 
 
+def test_a_fleet_too_small_for_the_floor_lands_and_says_so(tmp_path: Path) -> None:
+    """Five vehicles cannot cover `small` localisably (the oracle's optimum is six): every one
+    lands as a station, and the run ends with exit 1 saying the fleet is too small, not with
+    "cover objective met"."""
+    out = tmp_path / "demo"
+    proc = demo(out, "--uavs", "5")
+    try:
+        output, _ = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, output[-3000:]
+    assert "Traceback" not in output, output[-3000:]
+    assert "gcs run: fleet too small for the floor: all 5 stations landed" in output, output
+    assert "cover objective met" not in output, output[-3000:]
+    summary = json.loads((out / "run" / "summary.json").read_text())
+    assert summary["base_stations"] == 5 and summary["los3_fraction"] < 1.0, summary
+    assert all(not v["armed"] for v in summary["vehicles"]), summary["vehicles"]
+    events = [json.loads(line) for line in (out / "run" / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert "cover_short_of_vehicles" in kinds and "cover_complete" not in kinds
+
+
 def test_demo_interrupted_still_stops_the_simulator(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = demo(out)

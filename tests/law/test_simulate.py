@@ -47,6 +47,23 @@ def test_small_deploys_to_full_cover():
     assert summary["base_stations"] == len(result.base_stations) <= summary["uavs"] == 8
 
 
+def test_a_fleet_too_small_for_the_floor_never_reports_cover():
+    """Five vehicles on `small` (the oracle's localisable optimum is six, FireField plans
+    seven): every vehicle lands as a station, and the cover is reported short, not met."""
+    world = load_world("small")
+    result = simulate(world, seed=3, uavs=5)
+    summary = result.summary
+    assert summary["short_of_vehicles"] is True
+    assert summary["base_stations"] == 5
+    assert summary["los3_fraction"] < 1.0
+    assert summary["gcs_cover_time_s"] is None and summary["completion_time_s"] is None
+    # It ends when the last vehicle is down, not at the time limit.
+    assert summary["simulated_time_s"] < world.spec.time_limit_s - 30
+    events = [e.kind for e in result.engine.events]
+    assert "cover_short_of_vehicles" in events and "cover_complete" not in events
+    assert simulate(world, seed=3).summary["short_of_vehicles"] is False
+
+
 @pytest.mark.slow
 def test_paper_deploys_to_full_cover_with_spares_home():
     world = load_world("paper")
