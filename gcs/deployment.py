@@ -978,9 +978,10 @@ class DeploymentEngine(StationRepair):
         return sorted(done, key=lambda s: order[s.uav])
 
     def belief_cover_fraction(self) -> float:
-        """Share of known-free cells the registered stations see ≥ 3 times (belief only)."""
+        """Share of clear cells (known free, never seen occupied) the registered stations see
+        ≥ 3 times (belief only): what the plan view shows as covered."""
         count = self.planner.count((SiteStatus.REGISTERED,))
-        free = self.belief.known_free
+        free = self.belief.known_free & ~self.belief.occupied
         return float((count[free] >= REQUIRED_VIEWS).mean()) if free.any() else 0.0
 
     @property

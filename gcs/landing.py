@@ -70,6 +70,11 @@ class Site:
     core: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))  # supported
 
 
+# A plan out of vehicles with less than this left short of 3-LOS (clear cells) is complete:
+# about a person's footprint twice over, below what the belief map resolves reliably.
+SHORT_OF_COVER_M2 = 2.0
+
+
 class StationPlanner:
     """Greedy placement of base stations on the belief map."""
 
@@ -301,8 +306,13 @@ class StationPlanner:
                 yield from pool.add(self._lattice(near, crowded, step), demand, flat_support)
                 yield site
             if len(new) >= max_sites and flat_demand.any():
-                if self._pick(pool, demand, flat_support, min_support) is not None:
-                    self.short_of_vehicles_cells = int(np.count_nonzero(flat_demand))
+                # Cells a scan saw both free and occupied (a wall smeared by a drifting
+                # estimate) are no shortfall, nor is a sliver below SHORT_OF_COVER_M2.
+                left = np.count_nonzero(flat_demand & ~self.belief.occupied.ravel())
+                if left * self.belief.resolution**2 >= SHORT_OF_COVER_M2 and (
+                    self._pick(pool, demand, flat_support, min_support) is not None
+                ):
+                    self.short_of_vehicles_cells = int(left)
                 break
             if not flat_demand.any():
                 break
