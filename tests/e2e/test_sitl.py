@@ -191,8 +191,12 @@ def _events(run: Path) -> list[dict[str, Any]]:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("autopilot", "count", "scenario"),
-    # `small` takes 7 stations (gcs simulate --uavs 8: los3 1.0; with 5 UAVs 0.83), highrise
-    # ~65 (of 78 UAVs; 8 cover 24 %): eight instances, the scenario's own fleet size.
+    # `small` takes 7 stations headless (gcs simulate --uavs 8: los3 1.0; with 5 UAVs 0.90, the
+    # oracle's localisable optimum is 6), highrise ~65 (of 78 UAVs; 8 cover 24 %). Real
+    # autopilots' drifting estimates blur the belief map and cost the plan up to one station
+    # more: with 8 PX4 SIH vehicles and no spare, 1 run in 5 ended "fleet too small" (truth
+    # los3 0.9994). Nine PX4 SIH instances overload 2 cores (late ticks 21 %). The
+    # scenario's own fleet of 8.
     [("px4", 8, "small"), ("ardupilot", 8, "small")],
 )
 def test_sitl_fleet_deployed_by_gcs_run(
