@@ -1035,8 +1035,7 @@ def braking_filter(
         r = distance[keep[q]]
         unit[q, 0] = nx / _floor(r, 1e-9)
         unit[q, 1] = ny / _floor(r, 1e-9)
-        gap = r - separation  # closer than r_sep: an opening speed, as gcs.law.braking_filter
-        cap[q] = gap * gain if gap < 0 else _braking_curve(gap, accel, gain)
+        cap[q] = _braking_curve(r - separation, accel, gain)
         both = steered[a] and steered[b]
         share_i[q] = 0.5 if both else (1.0 if steered[a] else 0.0)
         share_j[q] = 0.5 if both else (1.0 if steered[b] else 0.0)

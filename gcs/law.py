@@ -418,19 +418,14 @@ def braking_filter(
     per UAV (N,): a vehicle that follows its commands late holds them longer; a pair takes
     the longer hold of its two.
 
-    Two pairs the commands alone misjudge:
+    With ``measured`` velocities m (N, 2) (the I/O-side filter, ``gcs.safety``), a vehicle that
+    has not yet picked up its command (a take-off transition, a late autopilot: PX4 SIH's lead
+    vehicle flew 0.34 m/s of a 0.87 m/s command away from its follower) closes faster than its
+    command says. The cap of each pair is lowered by the shortfall of both in opening it,
 
-    * Closer than r_sep, the cap continues the held curve's linear part below zero,
-      (r − r_sep)·p / (1 + p·h): an opening speed, so a pair that got too close separates
-      (as :func:`push_out_of_margin` does at walls).
-    * With ``measured`` velocities m (N, 2), a vehicle that has not yet picked up its command
-      (a take-off transition, a late autopilot: PX4 SIH's lead vehicle flew 0.34 m/s of a
-      0.87 m/s command away from its follower) closes faster than its command says. The cap
-      of each pair is lowered by the shortfall of both in opening it,
+        cap ← cap − max(0, (m_i − v_i)·n) − max(0, (v_j − m_j)·n)
 
-          cap ← cap − max(0, (m_i − v_i)·n) − max(0, (v_j − m_j)·n)
-
-      with v the desired commands.
+    with v the desired commands.
     """
     v = desired.copy()
     a, p = params.accel_m_s2, params.gain_per_s
@@ -444,11 +439,7 @@ def braking_filter(
     n = positions[j] - positions[i]
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
-    pair_hold = np.maximum(hold[i], hold[j])
-    gap = r - params.uav_separation_m
-    cap = np.where(
-        gap < 0, gap * p / (1.0 + p * pair_hold), held_braking_curve(gap, a, p, pair_hold)
-    )
+    cap = held_braking_curve(r - params.uav_separation_m, a, p, np.maximum(hold[i], hold[j]))
     if measured is not None:
         lag_i = np.einsum("pk,pk->p", measured[i] - desired[i], n)
         lag_j = np.einsum("pk,pk->p", desired[j] - measured[j], n)
@@ -466,6 +457,43 @@ def braking_filter(
         v, i, j, n, np.ascontiguousarray(cap), share_i, share_j, unit, wall_cap, walls,
         BRAKING_ITERATIONS,
     )  # fmt: skip
+    return v
+
+
+def push_pairs_apart(
+    positions: np.ndarray,
+    desired: np.ndarray,
+    steered: np.ndarray,
+    params: BrakingParams,
+    hold_s: float | np.ndarray = 0.0,
+) -> np.ndarray:
+    """Desired velocities (N, 2) with every pair closer than r_sep sent apart: for UAVs i, j at
+    r < r_sep, n the unit vector from i to j, the pair's closing speed (v_i − v_j)·n is cut
+    to the opening speed −(r_sep − r)·p / (1 + p·h) (the held curve's linear part continued
+    inside the separation, h the pair's longer hold), shared as :func:`braking_filter` shares
+    a cut. The braking filter caps closing speeds at zero there and would hold a pair that got
+    too close where it is; a late autopilot does let one in. Only in the I/O-side filter: the
+    engine's vehicles follow its commands, and separating them there moved stations off their
+    sites (paper seed 5: 71 stations, not localisable, against 66). Apply before
+    :func:`braking_filter`.
+    """
+    pairs = neighbour_pairs(positions, params.uav_separation_m)
+    if len(pairs) == 0:
+        return desired
+    hold = np.broadcast_to(np.asarray(hold_s, dtype=float), (len(positions),))
+    p = params.gain_per_s
+    v = desired.copy()
+    i, j = pairs[:, 0], pairs[:, 1]
+    n = positions[j] - positions[i]
+    r = np.hypot(n[:, 0], n[:, 1])
+    n /= np.maximum(r, 1e-9)[:, None]
+    opening = (params.uav_separation_m - r) * p / (1.0 + p * np.maximum(hold[i], hold[j]))
+    excess = np.maximum(np.einsum("pk,pk->p", v[i] - v[j], n) + opening, 0.0)
+    both = steered[i] & steered[j]
+    share_i = np.where(both, 0.5, np.where(steered[i], 1.0, 0.0))
+    share_j = np.where(both, 0.5, np.where(steered[j], 1.0, 0.0))
+    np.add.at(v, i, -(excess * share_i)[:, None] * n)
+    np.add.at(v, j, (excess * share_j)[:, None] * n)
     return v
 
 

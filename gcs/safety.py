@@ -96,8 +96,11 @@ class SetpointSafety:
         outside = ~inside & steered
         points = np.concatenate([points, wall[:, None, :]], axis=1)
         valid = np.concatenate([valid & ~outside[:, None], inside[:, None]], axis=1)
+        desired = law.push_pairs_apart(
+            positions, np.asarray(desired, dtype=float), steered, self.braking, hold
+        )
         desired = law.push_out_of_margin(
-            positions, np.asarray(desired, dtype=float), steered, points, valid, self.braking, hold
+            positions, desired, steered, points, valid, self.braking, hold
         )
         if outside.any():  # straight back in: at the margin's opening speed, at most v_max
             p = self.braking.gain_per_s
