@@ -393,7 +393,7 @@ def bench_console(count: int = 78, seconds: float = 2.0) -> dict[str, object]:
     ):
         world = load_world("paper")  # a world of its own, so each path has its own map
         MaterialMap._cache[world] = map_cls(world.area, world.obstacles)
-        model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+        model = UwbErrorModel.for_world(world)
         nodes = _Swarm(world, count, round(count * 60 / 78), warm + steps)
         engines[name] = engine_cls(
             world, nodes, model, tag_rate_hz=TAG_RATE_HZ, base_rate_hz=BASE_RATE_HZ, seed=1

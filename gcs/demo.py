@@ -37,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flavor", choices=("px4", "ardupilot"), default="px4")
     parser.add_argument("--uavs", type=int, help="number of vehicles (default: the scenario's)")
     parser.add_argument(
+        "--ideal",
+        action="store_true",
+        help="simulate the ideal UWB model (the paper's premise; docs/error_model.md)",
+    )
+    parser.add_argument(
         "--view", choices=("auto", "live", "lines", "none"), default="auto", help="as gcs run"
     )
     from . import web
@@ -125,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
         "--url", f"udpout:127.0.0.1:{port}", "--speedup", f"{args.speedup:g}",
         "--uwb", "tcp:0", "--uwb-base-rate", "2",
         "--write-fleet", str(fleet_file), "--stats-json", str(out / "sim_stats.json"),
-    ]  # fmt: skip
+    ] + (["--ideal"] if args.ideal else [])  # fmt: skip
     print(
         f"gcs demo: {count} simulated {args.flavor} vehicles on {world.spec.name}, "
         f"speedup {args.speedup:g}, in {out}",

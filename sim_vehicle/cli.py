@@ -100,6 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--uwb-base-rate", type=float, default=5.0, help="vehicle node report rate, Hz (default 5)"
     )
+    p.add_argument(
+        "--ideal",
+        action="store_true",
+        help="ideal UWB model (the paper's premise: concrete everywhere, the NLOS hint always "
+        "right, no LOS bias); default: the scenario's uwb.ideal (docs/error_model.md)",
+    )
     return p
 
 
@@ -237,7 +243,7 @@ class SimVehicleApp:
         if self.args.uwb:
             console = ConsoleEngine(
                 self.world, FleetUwbNodes(fleet, self.world),
-                UwbErrorModel(max_range_m=self.world.spec.uwb.max_range_m),
+                UwbErrorModel.for_world(self.world, ideal=self.args.ideal or None),
                 tag_rate_hz=self.args.uwb_rate, base_rate_hz=self.args.uwb_base_rate,
             )  # fmt: skip
             for k in range(3):
@@ -248,7 +254,7 @@ class SimVehicleApp:
         engine = ConsoleEngine(
             self.world,
             FleetUwbNodes(self.fleet, self.world),
-            UwbErrorModel(max_range_m=self.world.spec.uwb.max_range_m),
+            UwbErrorModel.for_world(self.world, ideal=self.args.ideal or None),
             tag_rate_hz=args.uwb_rate,
             base_rate_hz=args.uwb_base_rate,
             seed=args.seed,

@@ -476,8 +476,9 @@ class CompanionApp:
         self.endpoint = None
         if args.uwb:
             world = fleet.world
+            model = UwbErrorModel.for_world(world, ideal=getattr(args, "ideal", False) or None)
             self.engine = ConsoleEngine(
-                world, self.core.uwb_nodes, UwbErrorModel(max_range_m=world.spec.uwb.max_range_m),
+                world, self.core.uwb_nodes, model,
                 tag_rate_hz=args.uwb_rate, base_rate_hz=args.uwb_base_rate, seed=args.seed,
             )  # fmt: skip
             self.endpoint = uwb_endpoint(args.uwb, None)
@@ -611,6 +612,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uwb-rate", type=float, default=20.0, help="tag report rate, Hz (default 20)")
     p.add_argument(
         "--uwb-base-rate", type=float, default=5.0, help="vehicle node report rate, Hz (default 5)"
+    )
+    p.add_argument(
+        "--ideal",
+        action="store_true",
+        help="ideal UWB model (the paper's premise: concrete everywhere, the NLOS hint always "
+        "right, no LOS bias); default: the scenario's uwb.ideal (docs/error_model.md)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the UWB range errors")
     p.add_argument("--no-lidar", action="store_true", help="send no OBSTACLE_DISTANCE")

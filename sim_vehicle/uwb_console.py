@@ -562,6 +562,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--speedup", type=float, default=1.0, help="simulated s per wall s")
     parser.add_argument("--duration", type=float, help="stop after this much simulated time, s")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--ideal", action="store_true", help="ideal UWB model (docs/error_model.md)"
+    )
     args = parser.parse_args(argv)
 
     from sim_vehicle.uwb_model import UwbErrorModel
@@ -569,7 +572,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         world = load_world(args.scenario)
-        model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+        model = UwbErrorModel.for_world(world, ideal=args.ideal or None)
         nodes = ScenarioNodes(world, scenario_base_stations(world))
         engine = ConsoleEngine(
             world, nodes, model, tag_rate_hz=args.rate, base_rate_hz=args.base_rate,

@@ -108,6 +108,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from . import kernels
+from .materials import DEFAULT_MATERIAL, MATERIAL_NAMES, MATERIALS, code, table
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 NLOS_HINT_DB = 6.0  # rx − fp above this suggests NLOS (Decawave APS006 Part 3)
@@ -117,11 +118,13 @@ CHORD_EPS_M = 1e-6  # a chord shorter than this is a graze, not a crossing
 REACH_CACHE_POINTS = 20_000  # corner visibility kept for this many end points (≈ 20 MB)
 BOX_MARGIN_M = 1e-6  # a piece whose box is farther than this from a segment's is not clipped
 INTERFACE_LOSS_DB = 0.72  # normal-incidence air→concrete transmission loss, 1 − |Γ|², εr 5.24
+CONCRETE = code("concrete")
 
 
 def itu_concrete(frequency_hz: float) -> tuple[float, float]:
     """(εr', σ in S/m) of concrete, ITU-R P.2040-2 Table 3: εr' = 5.24, σ = 0.0462·f^0.7822."""
-    return 5.24, 0.0462 * (frequency_hz / 1e9) ** 0.7822
+    m = MATERIALS["concrete"]
+    return m.permittivity(frequency_hz), m.conductivity_s_m(frequency_hz)
 
 
 class SegmentWorld(Protocol):
@@ -189,8 +192,19 @@ class MaterialMap:
 
     _cache: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
 
-    def __init__(self, area: shapely.Polygon, obstacles: list[shapely.Polygon]) -> None:
+    def __init__(
+        self,
+        area: shapely.Polygon,
+        obstacles: list[shapely.Polygon],
+        materials: list[str] | None = None,
+        exterior: str = DEFAULT_MATERIAL,
+    ) -> None:
         self.regions = len(obstacles) + 1
+        names = list(materials) if materials is not None else [DEFAULT_MATERIAL] * len(obstacles)
+        if len(names) != len(obstacles):
+            raise ValueError(f"{len(names)} materials for {len(obstacles)} obstacles")
+        # Material code of each region (the outside last), for the loss and delay of a chord.
+        self.region_material = np.array([code(n) for n in [*names, exterior]], dtype=np.int64)
         taken = shapely.Polygon()
         pieces, owner = [], []
         for k, ob in enumerate(obstacles):
@@ -224,7 +238,12 @@ class MaterialMap:
         """The map of ``world``, built once per world object."""
         found = cls._cache.get(world)
         if found is None:
-            found = cls._cache[world] = cls(world.area, world.obstacles)
+            found = cls._cache[world] = cls(
+                world.area,
+                world.obstacles,
+                getattr(world, "obstacle_materials", None),
+                getattr(world, "exterior_material", DEFAULT_MATERIAL),
+            )
         return found
 
     @staticmethod
@@ -377,14 +396,24 @@ class LinkGeometry:
     distance_m: np.ndarray
     chord_m: np.ndarray
     detour_m: np.ndarray
+    material: np.ndarray | None = None  # (R,) material code of each region; None: concrete
 
     @property
     def shape(self) -> tuple[int, ...]:
         return self.distance_m.shape
 
+    @property
+    def region_material(self) -> np.ndarray:
+        """(R,) code (index in ``materials.MATERIAL_NAMES``) of each region's material."""
+        if self.material is None:
+            return np.full(self.chord_m.shape[-1], CONCRETE, dtype=np.int64)
+        return self.material
+
     def __getitem__(self, index: object) -> LinkGeometry:
         """The links selected by ``index`` on the leading axes."""
-        return LinkGeometry(self.distance_m[index], self.chord_m[index], self.detour_m[index])
+        return LinkGeometry(
+            self.distance_m[index], self.chord_m[index], self.detour_m[index], self.material
+        )
 
     @property
     def crossed(self) -> np.ndarray:
@@ -434,7 +463,10 @@ def link_geometry(world: SegmentWorld, a: np.ndarray, b: np.ndarray) -> LinkGeom
     rise = flat_b[:, 2:] - flat_a[:, 2:]  # empty in 2-D
     detour = np.where(blocked, np.sqrt(around**2 + (rise**2).sum(axis=1)), distance)
     return LinkGeometry(
-        distance.reshape(shape), chord.reshape(*shape, chord.shape[-1]), detour.reshape(shape)
+        distance.reshape(shape),
+        chord.reshape(*shape, chord.shape[-1]),
+        detour.reshape(shape),
+        materials.region_material,
     )
 
 
@@ -476,9 +508,12 @@ def _sum_per_link(values: np.ndarray, link: np.ndarray, links: int) -> np.ndarra
 
 @dataclass(frozen=True)
 class UwbErrorModel:
-    """DW1000-class TWR ranging: Gaussian LOS noise, material delay and detection bias in NLOS.
+    """DW1000-class TWR ranging: LOS noise and multipath, material delay and detection bias in
+    NLOS, an NLOS hint that is wrong as often as on hardware, and a receiver that loses links.
 
-    See the module docstring for the equations and where each default comes from.
+    The defaults are the realistic model; ``UwbErrorModel.ideal()`` is the paper's premise (every
+    obstacle concrete, the hint always right, no LOS bias, no decoding limit). See the module
+    docstring for the equations and ``docs/error_model.md`` for every default and its source.
     """
 
     los_sigma_m: float = 0.1
@@ -497,6 +532,32 @@ class UwbErrorModel:
     los_fp_gap_sigma_db: float = 1.5
     nlos_fp_gap_per_obstacle_db: float = 4.0
     sensitivity_dbm: float = -106.0
+    # ----- the realistic sources (each off in ``ideal()``) -----
+    range_sigma_per_m: float = 0.002  # σ_i² = σ² + (k·d_i)²: SNR falls with range
+    los_bias_mean_m: float = 0.05  # LOS: unresolved multipath delays the leading edge
+    multipath_probability: float = 0.1  # LOS link with a strong multipath component
+    multipath_gap_mean_db: float = 5.0  # … raises rx − fp by Exp(this)
+    multipath_bias_mean_m: float = 0.3  # … and delays the range by Exp(this)
+    los_gap_max_db: float = math.inf  # ideal: 5.5, so a LOS gap never reads > 6 dB
+    nlos_gap_min_db: float = 0.0  # ideal: 6.5, so an NLOS gap always reads > 6 dB
+    nlos_gap_offset_db: float = 4.0  # δ: first-path excess per region before the Exp(μ) part
+    thin_material_loss_db: float = 20.0  # A_ref: a region losing less acts as a fraction A/A_ref
+    decode_sensitivity_dbm: float = -106.0  # no packet below this total level
+    rssi_step_db: float = 0.5  # NLink carries RSSI in 0.5 dB steps
+    material_override: str | None = None  # ideal: "concrete", whatever the scenario says
+
+    IDEAL: ClassVar[dict[str, object]] = {
+        "range_sigma_per_m": 0.0,
+        "los_bias_mean_m": 0.0,
+        "multipath_probability": 0.0,
+        "los_gap_max_db": LOS_MAX_GAP_DB,
+        "nlos_gap_min_db": NLOS_MIN_GAP_DB,
+        "nlos_gap_offset_db": 0.0,
+        "thin_material_loss_db": 0.0,
+        "decode_sensitivity_dbm": -math.inf,
+        "rssi_step_db": 0.0,
+        "material_override": "concrete",
+    }
 
     def __post_init__(self) -> None:
         checks = {
@@ -513,17 +574,87 @@ class UwbErrorModel:
             "shadowing_sigma_db": self.shadowing_sigma_db >= 0,
             "los_fp_gap_sigma_db": self.los_fp_gap_sigma_db >= 0,
             "nlos_fp_gap_per_obstacle_db": self.nlos_fp_gap_per_obstacle_db >= 0,
+            "range_sigma_per_m": self.range_sigma_per_m >= 0,
+            "los_bias_mean_m": self.los_bias_mean_m >= 0,
+            "multipath_probability": 0 <= self.multipath_probability <= 1,
+            "multipath_gap_mean_db": self.multipath_gap_mean_db >= 0,
+            "multipath_bias_mean_m": self.multipath_bias_mean_m >= 0,
+            "nlos_gap_min_db": self.nlos_gap_min_db >= 0,
+            "nlos_gap_offset_db": self.nlos_gap_offset_db >= 0,
+            "thin_material_loss_db": self.thin_material_loss_db >= 0,
+            "rssi_step_db": self.rssi_step_db >= 0,
         }
         bad = [
             name for name, ok in checks.items() if not (ok and math.isfinite(getattr(self, name)))
         ]
-        if math.isnan(self.sensitivity_dbm) or self.sensitivity_dbm == math.inf:
-            bad.append("sensitivity_dbm")  # −inf is allowed: an ideal receiver
+        for name in ("sensitivity_dbm", "decode_sensitivity_dbm"):
+            value = getattr(self, name)
+            if math.isnan(value) or value == math.inf:
+                bad.append(name)  # −inf is allowed: an ideal receiver
+        if math.isnan(self.los_gap_max_db) or self.los_gap_max_db < 0:
+            bad.append("los_gap_max_db")  # +inf allowed: unclipped
+        if self.material_override is not None and self.material_override not in MATERIAL_NAMES:
+            bad.append("material_override")
         if bad:
             raise ValueError(
                 f"UwbErrorModel: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}"
             )
 
+    # ----- construction --------------------------------------------------------------------
+    @classmethod
+    def ideal(cls, **overrides: object) -> UwbErrorModel:
+        """The paper's premise, today's figures: ``IDEAL`` over the defaults, then ``overrides``."""
+        return cls(**{**cls.IDEAL, **overrides})
+
+    @property
+    def is_ideal(self) -> bool:
+        """Every realistic source is off (``IDEAL``'s values)."""
+        return all(getattr(self, k) == v for k, v in self.IDEAL.items())
+
+    @classmethod
+    def for_world(
+        cls, world: object, ideal: bool | None = None, **overrides: object
+    ) -> UwbErrorModel:
+        """The model of a scenario: its ``uwb`` block's range limit and ``ideal`` switch.
+
+        ``ideal`` (e.g. a ``--ideal`` flag) overrides the scenario's switch when not None.
+        """
+        uwb = getattr(getattr(world, "spec", None), "uwb", None)
+        if ideal is None:
+            ideal = bool(getattr(uwb, "ideal", False))
+        if uwb is not None:
+            overrides = {"max_range_m": uwb.max_range_m, **overrides}
+        return cls.ideal(**overrides) if ideal else cls(**overrides)
+
+    # ----- per-region material properties --------------------------------------------------
+    def region_properties(self, links: LinkGeometry) -> dict[str, np.ndarray]:
+        """(R,) per region: εr scale (εr'/εr'_concrete), attenuation rate dB/m, interface loss
+        dB (ITU-R P.2040-2, ``sim_vehicle.materials``), with ``material_override`` applied."""
+        codes = links.region_material
+        if self.material_override is not None:
+            codes = np.full_like(codes, code(self.material_override))
+        t = _material_table(self.center_frequency_hz)
+        return {
+            "permittivity_scale": t["permittivity"][codes] / t["permittivity"][CONCRETE],
+            "attenuation_db_m": t["attenuation_db_m"][codes],
+            "interface_loss_db": t["interface_loss_db"][codes],
+        }
+
+    def region_loss_db(self, links: LinkGeometry) -> np.ndarray:
+        """(..., R) penetration loss A_k = α_k·L_k + 2·T_k of each region crossed (0 elsewhere)."""
+        p = self.region_properties(links)
+        crossed = links.crossed
+        with np.errstate(invalid="ignore"):
+            loss = p["attenuation_db_m"] * links.chord_m + 2.0 * p["interface_loss_db"]
+        return np.where(crossed, loss, 0.0)
+
+    def thin_share(self, loss_db: np.ndarray) -> np.ndarray:
+        """s_k = min(1, A_k/A_ref): how much of a full obstacle a region of loss A_k acts as on
+        the total level, the first-path gap and the detection bias (1 in the ideal model)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.minimum(1.0, np.asarray(loss_db) / self.thin_material_loss_db)
+
+    # ----- means (for tables and tests) ----------------------------------------------------
     @property
     def reference_loss_db(self) -> float:
         """Free-space path loss at d0 = 1 m, 20·log10(4π·f_c·d0/c)."""
@@ -531,14 +662,18 @@ class UwbErrorModel:
 
     @property
     def mean_delay_factor(self) -> float:
-        """E[√εr − 1] for εr ~ U(εr_min, εr_max): the mean excess per metre of material."""
+        """E[√εr − 1] for εr ~ U(εr_min, εr_max) (concrete): the mean excess per metre."""
+        return self._delay_factor(1.0)
+
+    def _delay_factor(self, scale: float | np.ndarray) -> float | np.ndarray:
+        """E[√(s·εr) − 1] = √s·E[√εr] − 1 for εr ~ U(εr_min, εr_max)."""
         lo, hi = self.permittivity_min, self.permittivity_max
-        if hi - lo < 1e-12:
-            return math.sqrt(lo) - 1.0
-        return (2.0 / 3.0) * (hi**1.5 - lo**1.5) / (hi - lo) - 1.0
+        span = hi - lo
+        root = math.sqrt(lo) if span < 1e-12 else (2.0 / 3.0) * (hi**1.5 - lo**1.5) / span
+        return np.sqrt(scale) * root - 1.0
 
     def mean_rx_power_dbm(self, distance_m: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
-        """Mean total received power P_tx − PL(d) − n·L_obs, dBm."""
+        """Mean total received power P_tx − PL(d) − n·L_obs, dBm (n may be fractional: Σ s_k)."""
         d = np.maximum(np.asarray(distance_m, dtype=float), 1.0)
         return (
             self.tx_power_dbm
@@ -547,17 +682,25 @@ class UwbErrorModel:
             - self.obstacle_loss_db * np.asarray(obstacles, dtype=float)
         )
 
+    def range_sigma_m(self, distance_m: np.ndarray) -> np.ndarray:
+        """σ_i = √(σ² + (k·d_i)²), m."""
+        d = np.asarray(distance_m, dtype=float)
+        return np.sqrt(self.los_sigma_m**2 + (self.range_sigma_per_m * d) ** 2)
+
     def mean_bias_m(self, links: LinkGeometry) -> np.ndarray:
-        """E[dis − d] of each link: Σ_k L_k·E[√εr − 1] + n·μ_fp (0 in LOS)."""
-        return links.material_m * self.mean_delay_factor + (
-            links.obstacles_crossed * self.detection_bias_mean_m
-        )
+        """E[dis − d] of each link when its direct path is detected: Σ_k L_k·E[√εr_k − 1] +
+        μ_fp·Σ_k s_k through material; μ_LOS + p_mp·μ_mp in LOS."""
+        p = self.region_properties(links)
+        crossed = links.crossed
+        factor = self._delay_factor(p["permittivity_scale"])
+        share = self.thin_share(self.region_loss_db(links))
+        through = np.where(crossed, links.chord_m * factor + self.detection_bias_mean_m * share, 0)
+        los = self.los_bias_mean_m + self.multipath_probability * self.multipath_bias_mean_m
+        return np.where(links.nlos, through.sum(axis=-1), los)
 
     def penetration_loss_db(self, links: LinkGeometry) -> np.ndarray:
-        """Attenuation of the direct path through ITU-R P.2040 concrete, dB (module docstring)."""
-        eps, sigma = itu_concrete(self.center_frequency_hz)
-        rate_db_m = 1636.0 * sigma / math.sqrt(eps)
-        return links.material_m * rate_db_m + 2.0 * INTERFACE_LOSS_DB * links.obstacles_crossed
+        """Attenuation of the direct path through the material, Σ_k A_k dB (module docstring)."""
+        return self.region_loss_db(links).sum(axis=-1)
 
     def direct_path_detectable(self, links: LinkGeometry) -> np.ndarray:
         """Whether the direct path, through the material, clears the receiver's sensitivity.
@@ -566,8 +709,10 @@ class UwbErrorModel:
         range limit is ``max_range_m``'s job). With ``sensitivity_dbm = −inf`` it always does.
         """
         margin = self.mean_rx_power_dbm(links.distance_m, 0) - self.sensitivity_dbm
-        return self.penetration_loss_db(links) <= np.maximum(margin, 0.0)
+        loss = self.penetration_loss_db(links)
+        return np.isfinite(loss) & (loss <= np.maximum(margin, 0.0))  # metal: never
 
+    # ----- draws ---------------------------------------------------------------------------
     def sample(
         self, links: LinkGeometry, rng: np.random.Generator, size: tuple[int, ...] = ()
     ) -> RangeMeasurements:
@@ -582,35 +727,51 @@ class UwbErrorModel:
         length = chord[link, region]
         crossed = np.bincount(link, minlength=m)
         nlos = crossed > 0
+        props = self.region_properties(links)
+        scale = props["permittivity_scale"][region]
+        with np.errstate(invalid="ignore"):  # metal: ∞·L
+            loss = (
+                props["attenuation_db_m"][region] * length
+                + 2.0 * props["interface_loss_db"][region]
+            )
+        share = self.thin_share(loss)  # (E,) s_k of each region crossed
+        total_loss = _sum_per_link(loss[None], link, m)[0]
+        margin = self.mean_rx_power_dbm(distance, 0) - self.sensitivity_dbm
+        penetrates = np.isfinite(total_loss) & (total_loss <= np.maximum(margin, 0.0))
 
         # Range: Gaussian noise plus the excess of the first path detected. Through the
         # material: per region crossed its delay and a detection bias; around it: the detour.
         eps_r = rng.uniform(self.permittivity_min, self.permittivity_max, (trials, link.size))
-        detection = rng.exponential(self.detection_bias_mean_m, (trials, link.size))
-        through = _sum_per_link(length * (np.sqrt(eps_r) - 1.0) + detection, link, m)
+        detection = rng.exponential(self.detection_bias_mean_m, (trials, link.size)) * share
+        through = _sum_per_link(length * (np.sqrt(eps_r * scale) - 1.0) + detection, link, m)
         detour = links.detour_m.reshape(m)
         around = (detour - distance) + rng.exponential(self.detour_bias_mean_m, (trials, m))
-        penetrates = self.direct_path_detectable(links).reshape(m)
         bias = np.where(penetrates, through, around)
-        noise = rng.normal(0.0, self.los_sigma_m, (trials, m))
-        with np.errstate(invalid="ignore"):
-            dis = np.maximum(distance + noise + bias, 0.0)
+        noise = rng.normal(0.0, self.range_sigma_m(distance), (trials, m))
 
         # Power levels: link budget, then the first-path gap that carries the NLOS hint.
-        rx = self.mean_rx_power_dbm(distance, crossed) + rng.normal(
+        weight = _sum_per_link(share[None], link, m)[0]  # Σ_k s_k: obstacles' worth
+        rx = self.mean_rx_power_dbm(distance, weight) + rng.normal(
             0.0, self.shadowing_sigma_db, (trials, m)
         )
-        los_gap = np.clip(
-            rng.normal(self.los_fp_gap_db, self.los_fp_gap_sigma_db, (trials, m)),
-            0.0,
-            LOS_MAX_GAP_DB,
-        )
+        los_gap = rng.normal(self.los_fp_gap_db, self.los_fp_gap_sigma_db, (trials, m))
         extra = rng.exponential(self.nlos_fp_gap_per_obstacle_db, (trials, link.size))
-        nlos_gap = NLOS_MIN_GAP_DB + _sum_per_link(extra, link, m)
+        extra = (self.nlos_gap_offset_db + extra) * share
+        dropout = rng.random((trials, m)) < self.dropout_probability
+        # LOS multipath (drawn last, so the ideal model keeps the draws above unchanged).
+        strong = rng.random((trials, m)) < self.multipath_probability
+        mp_gap = rng.exponential(self.multipath_gap_mean_db, (trials, m)) * strong
+        mp_bias = rng.exponential(self.multipath_bias_mean_m, (trials, m)) * strong
+        los_bias = rng.exponential(self.los_bias_mean_m, (trials, m)) + mp_bias
+        los_gap = np.clip(los_gap + mp_gap, 0.0, self.los_gap_max_db)
+        nlos_gap = los_gap + self.nlos_gap_min_db + _sum_per_link(extra, link, m)
         fp = rx - np.where(nlos, nlos_gap, los_gap)
+        with np.errstate(invalid="ignore"):
+            dis = np.maximum(distance + noise + np.where(nlos, bias, los_bias), 0.0)
 
         unreachable = (distance > self.max_range_m) | (~penetrates & ~np.isfinite(detour))
-        lost = unreachable | (rng.random((trials, m)) < self.dropout_probability)
+        lost = unreachable | dropout | (rx < self.decode_sensitivity_dbm)
+        rx, fp = _quantise(rx, self.rssi_step_db), _quantise(fp, self.rssi_step_db)
         dis[lost] = np.nan
         rx[lost] = np.nan
         fp[lost] = np.nan
@@ -632,3 +793,21 @@ class UwbErrorModel:
         coordinate given. Returns arrays of the broadcast leading shape.
         """
         return self.sample(link_geometry(world, a, b), rng)
+
+
+def _quantise(values: np.ndarray, step: float) -> np.ndarray:
+    """Round to ``step`` (a radio's report resolution); unchanged when ``step`` is 0."""
+    if step <= 0:
+        return values
+    return np.round(values / step) * step
+
+
+_TABLES: dict[float, dict[str, np.ndarray]] = {}
+
+
+def _material_table(frequency_hz: float) -> dict[str, np.ndarray]:
+    """``materials.table`` at ``frequency_hz``, computed once per frequency."""
+    found = _TABLES.get(frequency_hz)
+    if found is None:
+        found = _TABLES[frequency_hz] = table(frequency_hz)
+    return found

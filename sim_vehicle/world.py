@@ -29,6 +29,7 @@ from scipy import ndimage
 from shapely.validation import explain_validity
 
 from . import kernels
+from .materials import DEFAULT_MATERIAL, canonical
 
 Point = tuple[float, float]
 
@@ -49,9 +50,20 @@ class ObstacleSpec(_Strict):
     rect: tuple[float, float, float, float] | None = Field(
         None, description="Rectangle [x_min, y_min, x_max, y_max] in m."
     )
+    material: str | None = Field(
+        None,
+        description="What it is made of (sim_vehicle.materials: concrete, masonry, drywall, "
+        "glass, wood, metal); the scenario's 'material' when omitted. Sets UWB loss and delay.",
+    )
 
     @model_validator(mode="after")
     def _one_shape(self) -> ObstacleSpec:
+        if self.material is not None:
+            try:
+                canonical(self.material)
+            except ValueError as exc:
+                label = f"obstacle '{self.name}'" if self.name else "obstacle"
+                raise ValueError(f"{label}: {exc}") from None
         if (self.polygon is None) == (self.rect is None):
             raise ValueError("give exactly one of 'polygon' or 'rect'")
         if self.rect is not None:
@@ -113,6 +125,11 @@ class UwbSpec(_Strict):
         15.0, gt=0, description="r_uwb: range within which a LOS base station counts for cover, m."
     )
     max_range_m: float = Field(40.0, gt=0, description="No range is measured beyond this, m.")
+    ideal: bool = Field(
+        False,
+        description="Ideal UWB (the paper's premise): every obstacle concrete, the NLOS hint "
+        "always right, no LOS bias; docs/error_model.md. --ideal sets it from the command line.",
+    )
 
 
 class TagSpec(_Strict):
@@ -131,6 +148,13 @@ class ScenarioSpec(_Strict):
     description: str = Field("", description="What the scenario represents.")
     area: list[Point] = Field(min_length=3, description="Floor outline in m; its edges are walls.")
     obstacles: list[ObstacleSpec] = Field(default_factory=list, description="Walls and blocks.")
+    material: str = Field(
+        DEFAULT_MATERIAL,
+        description="Material of every obstacle that names none (sim_vehicle.materials).",
+    )
+    exterior_material: str | None = Field(
+        None, description="Material outside the floor outline (facade); 'material' if omitted."
+    )
     start_box: StartBoxSpec
     uavs: int = Field(ge=3, le=1000, description="Number of UAVs entering.")
     initial_speed_m_s: float = Field(1.0, ge=0, description="|v0| at entry, random direction.")
@@ -143,6 +167,22 @@ class ScenarioSpec(_Strict):
     law: dict[str, Any] = Field(
         default_factory=dict, description="Ground-station law parameters; validated by gcs."
     )
+
+    @model_validator(mode="after")
+    def _known_material(self) -> ScenarioSpec:
+        for field, value in (
+            ("material", self.material),
+            ("exterior_material", self.exterior_material),
+        ):
+            try:
+                canonical(value or self.material)
+            except ValueError as exc:
+                raise ValueError(f"scenario {field}: {exc}") from None
+        return self
+
+    def obstacle_materials(self) -> list[str]:
+        """The canonical material name of each obstacle (the scenario default where unnamed)."""
+        return [canonical(ob.material or self.material) for ob in self.obstacles]
 
 
 def bundled_scenarios() -> list[str]:
@@ -282,6 +322,10 @@ class World:
             if not poly.intersects(self.area):
                 raise ScenarioError(f"{label}: field 'obstacles.{i}': lies outside the area")
             self.obstacles.append(poly)
+        # Ground truth for the UWB model (sim_vehicle.uwb_model.MaterialMap): what each
+        # obstacle is made of, and the outside of the floor outline (its exterior wall).
+        self.obstacle_materials: list[str] = spec.obstacle_materials()
+        self.exterior_material: str = canonical(spec.exterior_material or spec.material)
         self.free_space = self.area.difference(shapely.union_all(self.obstacles))
         self._check_start_box()
         # Wall segments: area boundary first (owner -1), then each obstacle's edges.

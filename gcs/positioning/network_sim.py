@@ -175,7 +175,7 @@ def station_rmse_comparison(
       (``network_crlb_m``, from the LOS pairs) and mean NEES (2 when consistent).
     """
     truth = np.asarray(stations, dtype=float)
-    model = model or UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+    model = model or UwbErrorModel.for_world(world)
     md = dataclasses.replace(model, los_sigma_m=sigma_m)
     k_total = len(truth)
     fixed = np.arange(k_total) < SURVEYED

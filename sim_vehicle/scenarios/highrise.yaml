@@ -2,15 +2,19 @@
 # and stairs) ringed by a 2.4 m corridor, six enclosed offices reached through 1.6 m door
 # openings (fire-egress width), a lobby where the UAVs arrive from the stair and an open-plan
 # area to the east. Walls are 0.2 m thick. From outside an office almost nothing inside it is
-# in line of sight.
+# in line of sight. Materials (UWB loss and delay, ITU-R P.2040-2; docs/scenarios.md): a
+# reinforced-concrete core and facade, drywall (plasterboard) corridor walls and partitions,
+# wooden desks and table, a steel cabinet.
 name: highrise
 description: >-
   40 m x 28 m office floor: central core, ring corridor, three offices south and three north
   behind 1.6 m doors, a west lobby with the start box, an east open-plan area. 0.2 m walls,
   furniture.
 area: [[0, 0], [40, 0], [40, 28], [0, 28]]
+material: drywall  # every obstacle that names no other: the walls and partitions
+exterior_material: concrete  # the facade
 obstacles:
-  - {name: core, rect: [14, 11, 26, 17]}
+  - {name: core, rect: [14, 11, 26, 17], material: concrete}
   # South wall line y = 8.5, one door per office.
   - {name: wall-s-1, rect: [0, 8.4, 5.0, 8.6]}
   - {name: wall-s-2, rect: [6.6, 8.4, 19.2, 8.6]}
@@ -27,12 +31,12 @@ obstacles:
   - {name: part-n-1, rect: [13.2, 19.6, 13.4, 28]}
   - {name: part-n-2, rect: [26.6, 19.6, 26.8, 28]}
   # Furniture.
-  - {name: desk-sw, rect: [3, 2.5, 7, 4]}
-  - {name: desk-s, rect: [18, 3, 22, 4.5]}
-  - {name: cabinet-se, rect: [36, 1, 39, 2.5]}
-  - {name: desk-nw, rect: [6, 24, 9, 25.5]}
-  - {name: desk-n, rect: [16, 23, 20, 24.5]}
-  - {name: table-e, rect: [32, 12.5, 35, 15.5]}
+  - {name: desk-sw, rect: [3, 2.5, 7, 4], material: wood}
+  - {name: desk-s, rect: [18, 3, 22, 4.5], material: wood}
+  - {name: cabinet-se, rect: [36, 1, 39, 2.5], material: metal}
+  - {name: desk-nw, rect: [6, 24, 9, 25.5], material: wood}
+  - {name: desk-n, rect: [16, 23, 20, 24.5], material: wood}
+  - {name: table-e, rect: [32, 12.5, 35, 15.5], material: wood}
 start_box: {min: [0.2, 8.8], max: [11.4, 19.2]}
 uavs: 78
 initial_speed_m_s: 0.5

@@ -5,6 +5,9 @@ description: >-
   The paper's simulation scenario (section 4): 70 m x 70 m, start box x in [0, 15],
   y in [55, 70], 78 UAVs at |v0| = 1 m/s, C0 = 40, relay distance 5 m. Disjoint blocks.
 area: [[0, 0], [70, 0], [70, 70], [0, 70]]
+# Solid blocks 4-10 m across in a high-rise: structural cores and shafts, reinforced concrete
+# (docs/scenarios.md).
+material: concrete
 obstacles:
   - {name: block-1, rect: [20, 57, 24, 65]}
   - {name: block-2, rect: [36, 58, 46, 62]}

@@ -2,6 +2,7 @@
 name: small
 description: A 20 m x 20 m room with one pillar, 8 UAVs entering mid-way along the west wall.
 area: [[0, 0], [20, 0], [20, 20], [0, 20]]
+material: concrete  # a 1.5 m structural pillar (docs/scenarios.md)
 obstacles:
   - {name: pillar, rect: [12, 11, 13.5, 12.5]}
 start_box: {min: [0, 7.5], max: [5, 12.5]}

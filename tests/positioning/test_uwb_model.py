@@ -85,8 +85,9 @@ def test_detour_is_the_shortest_way_around(block):
     assert not los.nlos and los.detour_m == pytest.approx(los.distance_m)
 
 
-def test_no_bias_in_los_and_the_bias_grows_with_the_chord_through_the_block(block):
-    model = UwbErrorModel(los_sigma_m=0.0, sensitivity_dbm=IDEAL)
+def test_no_bias_in_ideal_los_and_the_bias_grows_with_the_chord_through_the_block(block):
+    # The ideal model (no LOS multipath, no range-dependent σ): the material's delay alone.
+    model = UwbErrorModel.ideal(los_sigma_m=0.0, sensitivity_dbm=IDEAL)
     # Horizontal links through the block, entering at x = 20: chords from 0.5 m to 10 m.
     chord = np.array([0.5, 1.0, 2.0, 4.0, 7.0, 10.0])
     a = np.column_stack([np.full(6, 5.0), np.full(6, 30.0)])
@@ -115,7 +116,7 @@ def test_no_bias_in_los_and_the_bias_grows_with_the_chord_through_the_block(bloc
 
 
 def test_a_real_receiver_loses_the_direct_path_through_a_block_and_ranges_around_it(block):
-    model = UwbErrorModel(los_sigma_m=0.0)  # sensitivity −106 dBm
+    model = UwbErrorModel(los_sigma_m=0.0, range_sigma_per_m=0.0)  # sensitivity −106 dBm
     thick = link_geometry(block, np.array([10.0, 30.0]), np.array([40.0, 30.0]))
     assert model.penetration_loss_db(thick)[()] > 1000
     assert not model.direct_path_detectable(thick)
@@ -128,7 +129,8 @@ def test_a_real_receiver_loses_the_direct_path_through_a_block_and_ranges_around
     assert (r.dis_m - 4.0).mean() == pytest.approx(model.mean_bias_m(thin), rel=0.03)
     r = model.sample(thick, np.random.default_rng(4), (40_000,))
     excess = thick.detour_m - thick.distance_m
-    bias = r.dis_m - thick.distance_m
+    assert r.valid.mean() > 0.999  # rarely, shadowing takes the level below −106 dBm
+    bias = (r.dis_m - thick.distance_m)[r.valid]
     assert np.all(bias >= excess - 1e-9)
     assert bias.mean() == pytest.approx(excess + model.detour_bias_mean_m, rel=0.02)
     # 0.2 m of ITU-R P.2040 concrete at 6.49 GHz: about 30 dB (143 dB/m plus two interfaces).
@@ -153,8 +155,8 @@ def test_no_way_around_means_no_range():
     assert premise.valid.all()  # an ideal receiver hears through the wall
 
 
-def test_rssi_hint_separates_los_from_nlos_even_in_nlinks_half_db_steps(paper):
-    model = UwbErrorModel()
+def test_ideal_rssi_hint_separates_los_from_nlos_even_in_nlinks_half_db_steps(paper):
+    model = UwbErrorModel.ideal()
     rng = np.random.default_rng(3)
     a = rng.uniform(0.5, 69.5, size=(4000, 2))
     b = rng.uniform(0.5, 69.5, size=(4000, 2))
@@ -258,3 +260,134 @@ def test_bad_points_are_rejected(paper):
         )
     with pytest.raises(ValueError, match="shape"):
         model.measure(paper, np.zeros((2, 4)), np.zeros((2, 4)), np.random.default_rng())
+
+
+def _hint_errors(r: RangeMeasurements) -> tuple[float, float]:
+    """(LOS links hinted NLOS, NLOS links hinted LOS) as shares of the measured links."""
+    ok = r.valid
+    return (
+        float((r.nlos_hint & ~r.nlos & ok).sum() / (~r.nlos & ok).sum()),
+        float((~r.nlos_hint & r.nlos & ok).sum() / (r.nlos & ok).sum()),
+    )
+
+
+def test_realistic_hint_is_wrong_both_ways_at_a_reported_rate(paper):
+    # Maranò et al. 2010 and APS006 Part 3: 5–15 % of links misclassified on measured data.
+    rng = np.random.default_rng(11)
+    a = rng.uniform(0.5, 69.5, size=(20_000, 2))
+    b = rng.uniform(0.5, 69.5, size=(20_000, 2))
+    r = UwbErrorModel().measure(paper, a, b, rng)
+    los_as_nlos, nlos_as_los = _hint_errors(r)
+    assert 0.03 < los_as_nlos < 0.15 and 0.03 < nlos_as_los < 0.15
+    ok = r.valid
+    gap = (r.rx_rssi_dbm - r.fp_rssi_dbm)[ok]
+    # The gaps overlap: LOS above 6 dB and NLOS below it, both present; NLink's 0.5 dB steps.
+    assert (gap[~r.nlos[ok]] > NLOS_HINT_DB).any() and (gap[r.nlos[ok]] <= NLOS_HINT_DB).any()
+    np.testing.assert_allclose(r.rx_rssi_dbm[ok] * 2, np.round(r.rx_rssi_dbm[ok] * 2))
+    # The ideal model on the same links: never wrong.
+    ideal = UwbErrorModel.ideal().measure(paper, a, b, np.random.default_rng(11))
+    assert _hint_errors(ideal) == (0.0, 0.0)
+
+
+def test_thin_drywall_reads_los_more_often_than_concrete_and_delays_less():
+    walls = {
+        m: make_world([{"rect": [10, 0, 10.2, 60], "material": m}]) for m in ("drywall", "concrete")
+    }
+    a, b = np.array([8.0, 30.0]), np.array([12.0, 30.0])  # 4 m: both direct paths detected
+    model = UwbErrorModel()
+    out = {}
+    for m, world in walls.items():
+        links = link_geometry(world, a, b)
+        r = model.sample(links, np.random.default_rng(12), (20_000,))
+        assert r.nlos.all() and r.valid.all()
+        out[m] = (float((~r.nlos_hint).mean()), float(np.mean(r.dis_m - 4.0)))
+        assert out[m][1] == pytest.approx(model.mean_bias_m(links), rel=0.05)
+    assert out["drywall"][0] > 2 * out["concrete"][0]  # thin material: small first-path loss
+    assert out["drywall"][1] < 0.6 * out["concrete"][1]
+    # ITU-R P.2040-2: 0.2 m of plasterboard ≈ 10 dB, of concrete ≈ 30 dB.
+    loss = {m: model.penetration_loss_db(link_geometry(w, a, b))[()] for m, w in walls.items()}
+    assert loss["drywall"] == pytest.approx(0.2 * 48.8 + 0.54, abs=0.2)
+    assert loss["concrete"] == pytest.approx(0.2 * 142.6 + 1.45, abs=0.2)
+
+
+def test_metal_is_opaque_even_to_an_ideal_receiver():
+    world = make_world([{"rect": [20, 20, 30, 40], "material": "metal"}])
+    links = link_geometry(world, np.array([10.0, 30.0]), np.array([40.0, 30.0]))
+    model = UwbErrorModel(sensitivity_dbm=IDEAL)
+    assert not model.direct_path_detectable(links)
+    r = model.sample(links, np.random.default_rng(13), (2000,))
+    assert np.all(r.dis_m - links.distance_m > links.detour_m - links.distance_m - 0.5)
+
+
+def test_realistic_los_has_a_small_positive_bias_and_a_sigma_growing_with_range(paper):
+    model = UwbErrorModel(los_sigma_m=0.05)
+    a = np.array([[2.0, 50.0], [2.0, 50.0]])
+    b = np.array([[5.0, 50.0], [38.0, 50.0]])  # LOS along y = 50, 3 m and 36 m
+    links = link_geometry(paper, a, b)
+    assert not links.nlos.any()
+    r = model.sample(links, np.random.default_rng(14), (40_000,))
+    err = r.dis_m - links.distance_m
+    expected = model.los_bias_mean_m + model.multipath_probability * model.multipath_bias_mean_m
+    np.testing.assert_allclose(err.mean(axis=0), expected, atol=0.005)
+    assert np.all(err.mean(axis=0) > 0)
+    near, far = err.std(axis=0)
+    assert far > near
+    ideal = UwbErrorModel.ideal(los_sigma_m=0.05).sample(
+        links, np.random.default_rng(14), (40_000,)
+    )
+    np.testing.assert_allclose((ideal.dis_m - links.distance_m).mean(axis=0), 0.0, atol=0.002)
+
+
+def test_links_below_the_decoding_sensitivity_drop_out(block):
+    # Behind two blocks' worth of material the total level falls below −106 dBm at long range.
+    far = link_geometry(block, np.array([5.0, 30.0]), np.array([45.0, 30.0]))
+    model = UwbErrorModel(shadowing_sigma_db=0.0, obstacle_loss_db=40.0)
+    assert model.mean_rx_power_dbm(far.distance_m, 1.0) < model.decode_sensitivity_dbm
+    assert not model.sample(far, np.random.default_rng(15), (100,)).valid.any()
+    ideal = UwbErrorModel.ideal(shadowing_sigma_db=0.0, obstacle_loss_db=40.0)
+    assert ideal.sample(far, np.random.default_rng(15), (100,)).valid.all()
+
+
+def test_ideal_switch_from_scenario_and_override():
+    spec = {
+        "name": "t",
+        "area": [[0, 0], [20, 0], [20, 20], [0, 20]],
+        "start_box": {"min": [0, 0], "max": [5, 5]},
+        "uavs": 3,
+    }
+    plain = World(ScenarioSpec.model_validate(spec))
+    ideal = World(ScenarioSpec.model_validate({**spec, "uwb": {"ideal": True, "max_range_m": 30}}))
+    assert not UwbErrorModel.for_world(plain).is_ideal
+    assert UwbErrorModel.for_world(ideal).is_ideal
+    assert UwbErrorModel.for_world(ideal).max_range_m == 30
+    assert UwbErrorModel.for_world(plain, ideal=True).is_ideal
+    assert not UwbErrorModel.for_world(ideal, ideal=False).is_ideal
+
+
+def test_bad_material_names_the_obstacle_and_the_allowed_names(tmp_path):
+    import yaml
+
+    from sim_vehicle.world import ScenarioError
+
+    spec = {
+        "name": "t",
+        "area": [[0, 0], [20, 0], [20, 20], [0, 20]],
+        "start_box": {"min": [0, 0], "max": [5, 5]},
+        "uavs": 3,
+        "obstacles": [{"name": "pillar", "rect": [10, 10, 11, 11], "material": "cheese"}],
+    }
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    with pytest.raises(
+        ScenarioError,
+        match=r"obstacles.0.*obstacle 'pillar': unknown material "
+        r"'cheese': allowed are concrete, masonry, drywall, glass, wood, metal",
+    ):
+        load_world(path)
+    path.write_text(yaml.safe_dump({**spec, "obstacles": [], "material": "tin"}))
+    with pytest.raises(ScenarioError, match="scenario material: unknown material 'tin'"):
+        load_world(path)
+    path.write_text(
+        yaml.safe_dump({**spec, "material": "Brick", "obstacles": [{"rect": [10, 10, 11, 11]}]})
+    )
+    assert load_world(path).obstacle_materials == ["masonry"]
