@@ -9,24 +9,47 @@ against the regions' convex pieces, and the length D_i of the shortest path arou
 Which path the receiver detects first: the direct one, through the material, when its
 penetration loss fits in the link budget, else the path around the material:
 
-    A_i = Σ_k (α·L_ik + 2·T) ≤ P_LOS(d_i) − S          (direct path detected)
+    A_ik = α_k·L_ik + 2·T_k,   A_i = Σ_k A_ik ≤ P_LOS(d_i) − S     (direct path detected)
 
-with α the material's attenuation rate, T the loss of each air/material interface and S the
-receiver's sensitivity. Then the draws (``UwbErrorModel.sample``), one set per trial:
+with α_k the attenuation rate of region k's material, T_k the loss of each air/material
+interface (``sim_vehicle.materials``, ITU-R P.2040-2 Table 3; metal: α = ∞) and S the
+receiver's sensitivity. A region that loses less than A_ref acts as a fraction of a full
+obstacle on the total level, the first-path gap and the detection bias (a thin partition lets
+most of the energy through, so the whole channel drops with it):
 
-    dis_i = d_i + ε_i + Σ_k [ L_ik·(√εr_ik − 1) + β_ik ]      direct path detected
-    dis_i = d_i + ε_i + (D_i − d_i) + γ_i                      otherwise
-            ε_i ~ N(0, σ²),  εr_ik ~ U(εr_min, εr_max),  β_ik ~ Exp(μ_fp),  γ_i ~ Exp(μ_detour)
-    dis_i = NaN  if d_i > max_range_m, if there is no way around, or with dropout_probability
+    s_ik = min(1, A_ik / A_ref)                                    (A_ref = 0: s = 1, ideal)
 
-    P_i  = P_tx − PL(d_i) − n_i·L_obs + s_i,   s_i ~ N(0, σ_s²)        (total received power, dBm)
+Then the draws (``UwbErrorModel.sample``), one set per trial:
+
+    dis_i = d_i + ε_i + Σ_k [ L_ik·(√εr_ik − 1) + s_ik·β_ik ]     NLOS, direct path detected
+    dis_i = d_i + ε_i + (D_i − d_i) + γ_i                         NLOS otherwise
+    dis_i = d_i + ε_i + λ_i + B_i·ν_i                             LOS
+            ε_i ~ N(0, σ² + (k_σ·d_i)²),  εr_ik ~ U(εr_min, εr_max)·εr'_k/εr'_concrete,
+            β_ik ~ Exp(μ_fp),  γ_i ~ Exp(μ_detour),  λ_i ~ Exp(μ_LOS),
+            B_i ~ Bernoulli(p_mp) (a strong multipath component),  ν_i ~ Exp(μ_mp)
+    dis_i = NaN  if d_i > max_range_m, if there is no way around, with dropout_probability,
+                 or if P_i < S_decode (the packet is not decoded)
+
+    P_i  = P_tx − PL(d_i) − L_obs·Σ_k s_ik + s_i,   s_i ~ N(0, σ_s²)   (total received power, dBm)
     PL(d) = 20·log10(4π·f_c·d0 / c) + 10·η·log10(max(d, d0)/d0)
-    rx_i = P_i
-    fp_i = rx_i − g_i,   g_i ~ clip(N(g_LOS, σ_g²), 0, 5.5 dB)                in LOS  (n_i = 0)
-                         g_i = 6.5 dB + Σ_k Exp(mean g_NLOS)                   in NLOS (n_i > 0)
+    rx_i = q(P_i),  fp_i = q(P_i − g_i),  q: rounding to NLink's 0.5 dB steps
+    g_i  = clip(N(g_LOS, σ_g²) + B_i·Exp(μ_g,mp), 0, g_LOS,max)                    LOS
+    g_i  = g_LOS-draw + g_NLOS,min + Σ_k s_ik·(δ + Exp(μ_g,NLOS))                  NLOS
 
-so the receiver's NLOS hint ``rx − fp > 6 dB`` holds exactly on NLOS links, with half a dB to
-spare on either side: NLink carries RSSI in 0.5 dB steps, and a 6.001 dB gap would read 6.0.
+Realistic defaults (``UwbErrorModel()``): g_LOS,max = ∞ and g_NLOS,min = 0, so the gaps
+overlap as on hardware: a LOS link with strong multipath reads > 6 dB, and an NLOS link
+through thin material (small s) reads < 6 dB. On the paper floor the hint ``rx − fp > 6 dB``
+is wrong on about 6 % of LOS and 10 % of NLOS links, inside the 5–15 % that classifiers on
+measured data misclassify (Decawave APS006 Part 3: < 6 dB suggests LOS, > 10 dB NLOS,
+between ambiguous; Maranò, Gifford, Wymeersch & Win, IEEE JSAC 28(7) 2010).
+
+The ideal model (``UwbErrorModel.ideal()``, scenario ``uwb: {ideal: true}``, ``--ideal``) is
+the same code with the parameter set ``UwbErrorModel.IDEAL``: every region concrete, s = 1,
+g_LOS,max = 5.5 dB and g_NLOS,min = 6.5 dB (the hint holds exactly, with half a dB to spare
+on either side for NLink's 0.5 dB steps), k_σ = μ_LOS = p_mp = 0, S_decode = −∞, no rounding.
+It draws the very ranges and RX levels the model drew before these sources existed.
+
+Every default and its source: ``docs/error_model.md``.
 
 Through the material
 --------------------
@@ -83,12 +106,24 @@ Link budget and RSSI
   about −85 dBm; that compression is not modelled.
 * L_obs = 10 dB per obstacle on the total level: most of the energy that reaches the receiver
   behind a block has gone around it, so the total level drops far less than the direct path.
+* L_obs·s_k: a 0.2 m drywall partition (A = 10 dB, s = 0.5) takes 5 dB off the total level,
+  a concrete wall or block (s = 1) 10 dB.
 * RX − FP gap: Decawave APS006 Part 3 ("DW1000 diagnostics for NLOS channels"): a difference
-  below 6 dB suggests LOS, above 10 dB NLOS. g_LOS = 2.5 ± 1.5 dB clipped to [0, 5.5];
-  g_NLOS = 4 dB of extra first-path attenuation per obstacle, so a single-obstacle NLOS link
-  averages 10.5 dB.
+  below 6 dB suggests LOS, above 10 dB NLOS, between ambiguous. g_LOS = 2.5 ± 1.5 dB. A strong
+  multipath component (p_mp = 0.1 of LOS links) adds Exp(5 dB) to the gap and Exp(0.3 m) to the
+  range: the leading edge merges with a reflection close behind the direct path (Decawave
+  APS011 "Sources of error in DW1000 based TWR", multipath; Barral et al. 2019 measured LOS
+  errors of 0.1–0.3 m in cluttered rooms). NLOS: δ = 4 dB plus Exp(4 dB) of extra first-path
+  attenuation per full obstacle, so a single concrete obstacle averages 10.5 dB (APS006's
+  "likely NLOS" side), and a drywall partition about 6.5 dB: in the ambiguous band.
 * LOS σ = 0.1 m: calibrated DW1000 TWR (DW1000 datasheet, ±10 cm; facts.md). The Crazyflie LPS
-  filter assumes 0.25 m, a conservative figure for uncalibrated antennas.
+  filter assumes 0.25 m, a conservative figure for uncalibrated antennas. It grows with range
+  as the SNR falls (leading-edge jitter ∝ 1/√SNR, APS011): k_σ = 2 mm per metre in quadrature,
+  4 cm at 20 m, 8 cm at 40 m (order of magnitude of measured DW1000 TWR spreads, e.g. Jiménez &
+  Seco, IPIN 2016; not fitted to one data set). λ ~ Exp(5 cm): the small positive LOS bias of
+  unresolved multipath.
+* Decoding: a packet whose total level is below S_decode = −106 dBm (the sensitivity above)
+  is lost, so a long link behind obstacles drops out instead of ranging.
 
 Every trial draws εr, β, γ, ε and the levels afresh: each is an independent realisation of a link
 whose material is unknown (an ensemble over buildings), not a time series of one static link.
@@ -695,8 +730,13 @@ class UwbErrorModel:
         factor = self._delay_factor(p["permittivity_scale"])
         share = self.thin_share(self.region_loss_db(links))
         through = np.where(crossed, links.chord_m * factor + self.detection_bias_mean_m * share, 0)
-        los = self.los_bias_mean_m + self.multipath_probability * self.multipath_bias_mean_m
-        return np.where(links.nlos, through.sum(axis=-1), los)
+        return np.where(links.nlos, through.sum(axis=-1), self.mean_los_bias_m)
+
+    @property
+    def mean_los_bias_m(self) -> float:
+        """E[dis − d] of a LOS link, μ_LOS + p_mp·μ_mp: what an antenna-delay calibration in
+        LOS (Decawave APS014) measures and takes off every range."""
+        return self.los_bias_mean_m + self.multipath_probability * self.multipath_bias_mean_m
 
     def penetration_loss_db(self, links: LinkGeometry) -> np.ndarray:
         """Attenuation of the direct path through the material, Σ_k A_k dB (module docstring)."""

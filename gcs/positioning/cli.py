@@ -61,6 +61,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floor-resolution", type=float, default=1.0, help="map cell size, m")
     parser.add_argument("--floor-trials", type=int, default=10, help="trials per map cell")
     parser.add_argument("--chain-trials", type=int, default=200, help="self-localisation trials")
+    parser.add_argument(
+        "--ideal",
+        action="store_true",
+        help="ideal UWB model (the paper's premise: concrete everywhere, the NLOS hint always "
+        "right, no LOS bias, no decoding limit); default: the scenario's uwb.ideal",
+    )
 
 
 def _jsonable(value: object) -> object:
@@ -125,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         floor_resolution_m=args.floor_resolution,
         floor_trials=args.floor_trials,
         chain_trials=args.chain_trials,
+        ideal=args.ideal or None,
     )
     report = _jsonable(result.report)
     report["deployment_source"] = str(args.anchors) if args.anchors else "gcs simulate"
@@ -142,18 +149,37 @@ def run(args: argparse.Namespace) -> int:
         " m) through the blocks; with a real receiver "
         f"{report['baseline_direct_paths_detectable']} of 8 direct paths survive (detour column)"
     )
-    print("  RMSE (m)  baseline: LS  robust  detour | deployed: all-LOS  CRLB  nearest3  self-loc")
+    print(
+        f"  UWB model: {'ideal (the paper premise)' if report['ideal'] else 'realistic'}; "
+        "real receiver: -106 dBm, the scenario's range limit, LS and robust on the same ranges"
+    )
+    print(
+        "  RMSE (m)  baseline: LS  robust  detour  real  real-robust | "
+        "deployed: all-LOS  CRLB  nearest3  self-loc | hint wrong: LOS→N  NLOS→L"
+    )
     for row in report["rows"]:
         print(
             f"  σ {row['sigma_m']:4.2f}            {_fmt(row['baseline_rmse_m'])}   "
-            f"{_fmt(row['baseline_robust_rmse_m'])}   {_fmt(row['baseline_detour_rmse_m'])} |"
+            f"{_fmt(row['baseline_robust_rmse_m'])}   {_fmt(row['baseline_detour_rmse_m'])} "
+            f"{_fmt(row['baseline_real_rmse_fixed_m'])}   "
+            f"{_fmt(row['baseline_real_robust_rmse_fixed_m'])}      |"
             f"           {_fmt(row['deployed_rmse_m'])} {_fmt(row['deployed_crlb_m'])}     "
             f"{_fmt(row['deployed_nearest3_rmse_m'])}     "
-            f"{_fmt(row['deployed_selflocalised_rmse_m'])}"
+            f"{_fmt(row['deployed_selflocalised_rmse_m'])} |"
+            f"             {_fmt(row['deployed_hint_los_as_nlos'])}  "
+            f"{_fmt(row['deployed_hint_nlos_as_los'])}"
         )
+    last = report["rows"][-1]
+    print(
+        f"  real receiver: {last['baseline_real_ranges']:.1f} of 8 ranges arrive, "
+        f"no fix in {100 * last['baseline_real_no_fix_fraction']:.0f} % of trials "
+        "(the real columns are over the trials with a fix)"
+    )
     print(
         f"  whole floor at σ = {report['floor']['sigma_m']:g} m: "
         f"p95 error {_fmt(report['deployed_p95_error_m'])} m over {report['floor']['cells']} cells"
+        f"; hint wrong on {_fmt(100 * report['floor']['hint_los_as_nlos'])} % of LOS and "
+        f"{_fmt(100 * report['floor']['hint_nlos_as_los'])} % of NLOS links"
     )
     print(
         f"  took {report['timing_s']['deployment']:.1f} s (deployment) + "

@@ -8,10 +8,14 @@ two anchor sets, each estimator seeing the same draws of its set's ranges:
   what a perimeter system does. Its anchors are 35–73 m from the tag behind blocks metres
   thick, so the baseline's error model takes the paper's premise that they all range: a range
   limit of the floor's diagonal (the scenario's own limit would leave three) and an ideal
-  receiver (``sensitivity_dbm = −inf``) that detects the direct path through the blocks.
-  Reported beside it, for information: the robust estimator (soft-L1 + residual check) on the
-  same ranges, and the common method with the real sensitivity, where the first paths go
-  around the blocks (``baseline_detour_*``).
+  receiver (``sensitivity_dbm = decode_sensitivity_dbm = −inf``) that detects the direct path
+  through the blocks. Reported beside it: the robust estimator (soft-L1 + residual check) on
+  the same ranges, the common method with the real sensitivity but the premise's range limit
+  (first paths go around the blocks, ``baseline_detour_*``), and the **real receiver**
+  (``baseline_real_*``, ``baseline_real_robust_*``): the scenario's own model, sensitivity
+  −106 dBm and range limit, least squares and the robust estimator on the same draws. Where
+  fewer than three ranges arrive there is no fix: its error counts as infinite in the RMSE
+  and ``*_no_fix_fraction`` says how often; ``*_rmse_fixed_m`` is over the trials with one.
 * **deployed**: the base stations the swarm landed, within the scenario's range limit.
   Headline: every hinted-LOS anchor (``Selection.ALL_LOS``, robust fit, efficient refit); its
   RMSE is compared with the Cramér–Rao bound of the anchors it used (RMS over trials of
@@ -23,7 +27,17 @@ With the same σ the deployed stations are also self-localised down the landing 
 (``chain``) and the tag located from those estimated positions, since indoors nobody surveys
 them. Floor-wide: at the largest σ every free cell of a grid is located ``floor_trials``
 times with the deployed set; the per-cell RMSE and CRLB maps and their 95th percentiles are
-reported. Ground truth (which ranges were NLOS) is used only to score, never to select.
+reported.
+
+Every estimator sees ranges with the antenna-delay calibration applied: the mean LOS error of
+the modules (``UwbErrorModel.mean_los_bias_m``, 8 cm with the realistic multipath, 0 in the
+ideal model) is taken off every range, as a deployment calibrated in LOS at a surveyed
+distance (Decawave APS014) would. The rest of the LOS multipath (its spread and tail) and all
+the NLOS excess stay in the ranges.
+
+Ground truth (which ranges were NLOS) is used only to score, never to select:
+``*_hint_los_as_nlos`` and ``*_hint_nlos_as_los`` are the realised misclassification rates
+of the receiver's hint (shares of the measured LOS and NLOS links).
 """
 
 from __future__ import annotations
@@ -62,12 +76,19 @@ class MonteCarlo:
     def rmse(self) -> float:
         return float(np.sqrt(np.mean(self.errors**2)))
 
+    @property
+    def no_fix_fraction(self) -> float:
+        return float(np.mean(~np.isfinite(self.errors)))
+
     def summary(self, prefix: str) -> dict[str, object]:
         """Figures of this run; a bound that is infinite (collinear anchors) is reported as
         None and counted in ``*_singular_fraction``."""
         rms_bound = float(np.sqrt(np.mean(self.crlb**2)))
+        fixed = self.errors[np.isfinite(self.errors)]
         return {
             f"{prefix}_rmse_m": self.rmse,
+            f"{prefix}_rmse_fixed_m": float(np.sqrt(np.mean(fixed**2))) if fixed.size else None,
+            f"{prefix}_no_fix_fraction": self.no_fix_fraction,
             f"{prefix}_crlb_m": rms_bound if np.isfinite(rms_bound) else None,
             f"{prefix}_singular_fraction": float(np.mean(~np.isfinite(self.crlb))),
             f"{prefix}_p95_m": float(np.percentile(self.errors, 95)),
@@ -120,9 +141,32 @@ def monte_carlo_fix(
     robust: bool = True,
 ) -> MonteCarlo:
     """Draw ``trials`` range sets from ``anchors`` (K, 2) to ``tag`` and locate it with ``rule``."""
-    meas = model.sample(link_geometry(world, anchors, tag), rng, (trials,))
+    meas = calibrated(
+        model.sample(link_geometry(world, anchors, tag), rng, (trials,)), model.mean_los_bias_m
+    )
     used, los_count = select_anchors(meas.dis_m, meas.nlos_hint, rule)
     return score(anchors, tag, meas, used, los_count, model.los_sigma_m, robust)
+
+
+def calibrated(meas: RangeMeasurements, offset_m: float) -> RangeMeasurements:
+    """``meas`` with ``offset_m`` (an antenna-delay calibration) taken off every range."""
+    if offset_m == 0.0:
+        return meas
+    return dataclasses.replace(meas, dis_m=meas.dis_m - offset_m)
+
+
+def hint_errors(meas: RangeMeasurements) -> dict[str, float | None]:
+    """Realised misclassification of the receiver's hint over the measured links: the share
+    of LOS links hinted NLOS and of NLOS links hinted LOS (None where there are none)."""
+    ok = meas.valid
+    los, nlos = ok & ~meas.nlos, ok & meas.nlos
+    hint = meas.nlos_hint
+    return {
+        "hint_los_as_nlos": float((hint & los).sum() / los.sum()) if los.any() else None,
+        "hint_nlos_as_los": float((~hint & nlos).sum() / nlos.sum()) if nlos.any() else None,
+        "los_links": int(los.sum()),
+        "nlos_links": int(nlos.sum()),
+    }
 
 
 def premise_range_m(world) -> float:
@@ -188,10 +232,12 @@ def floor_map(
     resolution_m: float,
     trials: int,
     chunk_links: int = 60_000,
+    hints: dict | None = None,
 ):
     """Monte-Carlo RMSE and CRLB (ny, nx) per free cell with the ``all_los`` rule; NaN elsewhere.
 
     A cell where no fix can be made (fewer than three ranges) is +inf in the RMSE map.
+    ``hints``, if given, receives the realised misclassification of the hint (``hint_errors``).
     """
     grid = world.grid(resolution_m)
     free = world.free_mask(grid)
@@ -201,11 +247,19 @@ def floor_map(
     bound = np.full(len(cells), np.nan)
     step = max(1, chunk_links // k)
     sigma = model.los_sigma_m
+    counts = np.zeros(4, dtype=np.int64)  # LOS, LOS hinted NLOS, NLOS, NLOS hinted LOS
     for i in range(0, len(cells), step):
         c = cells[i : i + step]
         links = link_geometry(world, anchors[None], c[:, None])  # (cells, K), once per chunk
-        meas = model.sample(links, rng, (trials,))
+        meas = calibrated(model.sample(links, rng, (trials,)), model.mean_los_bias_m)
         ranges = meas.dis_m.reshape(-1, k)
+        ok, hint = meas.valid, meas.nlos_hint
+        counts += [
+            (ok & ~meas.nlos).sum(),
+            (ok & ~meas.nlos & hint).sum(),
+            (ok & meas.nlos).sum(),
+            (ok & meas.nlos & ~hint).sum(),
+        ]
         used, los_count = select_anchors(ranges, meas.nlos_hint.reshape(-1, k), Selection.ALL_LOS)
         fix = locate_batch(anchors, ranges, used, sigma, los_count=los_count)
         truth = np.broadcast_to(c, (trials, len(c), 2)).reshape(-1, 2)
@@ -220,6 +274,13 @@ def floor_map(
     crlb_map[free] = bound
     x0, y0 = grid.origin
     extent = (x0, x0 + grid.shape[1] * grid.resolution, y0, y0 + grid.shape[0] * grid.resolution)
+    if hints is not None:
+        hints.update(
+            hint_los_as_nlos=float(counts[1] / max(counts[0], 1)),
+            hint_nlos_as_los=float(counts[3] / max(counts[2], 1)),
+            los_links=int(counts[0]),
+            nlos_links=int(counts[2]),
+        )
     return rmse_map, crlb_map, extent
 
 
@@ -236,13 +297,17 @@ def compare(
     floor_resolution_m: float = 1.0,
     floor_trials: int = 10,
     chain_trials: int = 200,
+    ideal: bool | None = None,
 ) -> Comparison:
-    """Run the whole comparison; see the module docstring."""
-    model = model or UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+    """Run the whole comparison; see the module docstring. ``ideal`` (when ``model`` is not
+    given) overrides the scenario's ``uwb.ideal`` switch."""
+    model = model or UwbErrorModel.for_world(world, ideal=ideal)
     detour_model = dataclasses.replace(
         model, max_range_m=max(model.max_range_m, premise_range_m(world))
     )
-    baseline_model = dataclasses.replace(detour_model, sensitivity_dbm=-math.inf)
+    baseline_model = dataclasses.replace(
+        detour_model, sensitivity_dbm=-math.inf, decode_sensitivity_dbm=-math.inf
+    )
     tag = np.asarray(tag, dtype=float)
     deployed = np.asarray(deployed, dtype=float)
     baseline = np.asarray(baseline, dtype=float)
@@ -263,17 +328,23 @@ def compare(
         mb = dataclasses.replace(baseline_model, los_sigma_m=sigma)
         md = dataclasses.replace(model, los_sigma_m=sigma)
 
-        meas_b = mb.sample(base_links, rng, (trials,))
+        cal = model.mean_los_bias_m
+        meas_b = calibrated(mb.sample(base_links, rng, (trials,)), cal)
         every, count_b = select_anchors(meas_b.dis_m, meas_b.nlos_hint, Selection.ALL)
         common = score(baseline, tag, meas_b, every, count_b, sigma, robust=False)
         robust = score(baseline, tag, meas_b, every, count_b, sigma, robust=True)
-        meas_r = dataclasses.replace(detour_model, los_sigma_m=sigma).sample(
-            base_links, rng, (trials,)
+        meas_r = calibrated(
+            dataclasses.replace(detour_model, los_sigma_m=sigma).sample(base_links, rng, (trials,)),
+            cal,
         )
         every_r, count_r = select_anchors(meas_r.dis_m, meas_r.nlos_hint, Selection.ALL)
         detour = score(baseline, tag, meas_r, every_r, count_r, sigma, robust=False)
+        meas_q = calibrated(md.sample(base_links, rng, (trials,)), cal)  # real receiver
+        every_q, count_q = select_anchors(meas_q.dis_m, meas_q.nlos_hint, Selection.ALL)
+        real = score(baseline, tag, meas_q, every_q, count_q, sigma, robust=False)
+        real_robust = score(baseline, tag, meas_q, every_q, count_q, sigma, robust=True)
 
-        meas_d = md.sample(dep_links, rng, (trials,))
+        meas_d = calibrated(md.sample(dep_links, rng, (trials,)), cal)
         los, count_d = select_anchors(meas_d.dis_m, meas_d.nlos_hint, Selection.ALL_LOS)
         dep = score(deployed, tag, meas_d, los, count_d, sigma)
         triple, _ = nearest_good_triple(deployed, meas_d.dis_m, meas_d.nlos_hint, dep.fix.position)
@@ -282,7 +353,7 @@ def compare(
         near_raw = score(deployed, tag, meas_d, raw3, count_d, sigma)
 
         chain = self_localise(world, deployed, md, rng, chain_trials)
-        meas_s = md.sample(dep_links, rng, (chain_trials,))
+        meas_s = calibrated(md.sample(dep_links, rng, (chain_trials,)), cal)
         los_s, count_s = select_anchors(meas_s.dis_m, meas_s.nlos_hint, Selection.ALL_LOS)
         selfloc = score(
             deployed, tag, meas_s, los_s, count_s, sigma, solver_anchors=chain.estimates
@@ -297,10 +368,17 @@ def compare(
         row.update(common.summary("baseline"))
         row.update(robust.summary("baseline_robust"))
         row.update(detour.summary("baseline_detour"))
+        row.update(real.summary("baseline_real"))
+        row.update(real_robust.summary("baseline_real_robust"))
+        row["baseline_real_ranges"] = float(meas_q.valid.sum(axis=1).mean())
         row.update(dep.summary("deployed"))
         row.update(near.summary("deployed_nearest3"))
         row.update(near_raw.summary("deployed_nearest3_raw"))
         row["deployed_selflocalised_rmse_m"] = selfloc.rmse
+        row["deployed_crlb_ratio"] = (
+            dep.rmse / row["deployed_crlb_m"] if row["deployed_crlb_m"] else None
+        )
+        row.update({f"deployed_{k}": v for k, v in hint_errors(meas_d).items()})
         row["chain_max_depth"] = int(chain.depth.max())
         row["chain_lost_fraction"] = chain.lost_fraction
         rows.append(row)
@@ -308,8 +386,9 @@ def compare(
     floor_sigma = max(sigmas)
     rng = np.random.default_rng(streams[-1])
     m = dataclasses.replace(model, los_sigma_m=floor_sigma)
+    floor_hints: dict = {}
     out.floor_rmse, out.floor_crlb, out.floor_extent = floor_map(
-        world, deployed, m, rng, floor_resolution_m, floor_trials
+        world, deployed, m, rng, floor_resolution_m, floor_trials, hints=floor_hints
     )
     free = ~np.isnan(out.floor_rmse)  # free cells; +inf where no fix could be made
     fixable = np.isfinite(out.floor_rmse[free])
@@ -320,6 +399,8 @@ def compare(
         "trials": trials,
         "tag_m": tag.tolist(),
         "model": {k: v for k, v in dataclasses.asdict(model).items() if k != "los_sigma_m"},
+        "ideal": model.is_ideal,
+        "range_calibration_m": model.mean_los_bias_m,
         "baseline_premise": (
             "every perimeter anchor ranges the tag (range limit: the floor's diagonal) and its "
             "direct path through the blocks is detected (ideal receiver); baseline_detour_* "
@@ -349,6 +430,7 @@ def compare(
             "p95_crlb_m": float(np.percentile(out.floor_crlb[free], 95)),
             "cells_above_1m": float(np.mean(out.floor_rmse[free] > 1.0)),
             "cells_without_fix": float(np.mean(~fixable)),
+            **floor_hints,
         },
         "chain_growth": {f"{s:g}": out.chains[s].growth() for s in sigmas},
     }
