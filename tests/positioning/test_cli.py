@@ -17,6 +17,11 @@ ROW_KEYS = {
     "deployed_rmse_m",
     "deployed_crlb_m",
     "deployed_nearest3_rmse_m",
+    "baseline_real_rmse_m",
+    "baseline_real_robust_rmse_m",
+    "baseline_real_no_fix_fraction",
+    "deployed_hint_los_as_nlos",
+    "deployed_hint_nlos_as_los",
 }
 
 
@@ -62,9 +67,16 @@ def test_writes_json_with_the_keys_and_the_figures(tmp_path, standin_paper_file)
         assert row["baseline_rmse_m"] > 5.0
         assert row["baseline_anchors_used"] == 8 and row["baseline_nlos_used"] == 7
         assert row["deployed_rmse_m"] <= 1.25 * row["deployed_crlb_m"]
-        assert row["deployed_nlos_used"] == 0
+        # The realistic hint is wrong on some links both ways, so a few NLOS ranges pass the
+        # hint (the ideal run below uses none); the residual check keeps the fix on the bound.
+        assert row["deployed_nlos_used"] < 2.0
+        assert 0.02 < row["deployed_hint_los_as_nlos"] < 0.15
+        assert 0.02 < row["deployed_hint_nlos_as_los"] < 0.15
         assert row["deployed_nearest3_anchors_used"] == 3
+        assert row["baseline_real_rmse_fixed_m"] > row["deployed_rmse_m"]
     assert report["rows"][-1]["deployed_rmse_m"] <= 1.2
+    assert not report["ideal"] and report["range_calibration_m"] > 0
+    assert report["floor"]["hint_nlos_as_los"] > 0
     assert report["baseline_max_range_m"] >= 73.0 > report["deployed_max_range_m"]
     assert [link["obstacles"] > 0 for link in report["baseline_links"]].count(True) == 7
     assert report["deployed_p95_error_m"] > 0
@@ -151,3 +163,19 @@ def test_deploys_with_gcs_simulate_and_saves_the_stations_for_reuse(tmp_path):
     again = run_cli(*common, "--anchors", str(saved), "--json", str(second))
     assert again.returncode == 0, again.stderr
     assert json.loads(second.read_text())["rows"] == report["rows"]
+
+
+def test_ideal_switch_gives_the_papers_premise(tmp_path, standin_paper_file):
+    report_path = tmp_path / "ideal.json"
+    proc = run_cli(
+        "--ideal", "--anchors", standin_paper_file, "--trials", "200", "--sigmas", "0.4",
+        "--floor-resolution", "5", "--floor-trials", "2", "--chain-trials", "10",
+        "--json", str(report_path),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(report_path.read_text())
+    assert report["ideal"] and report["range_calibration_m"] == 0
+    (row,) = report["rows"]
+    assert row["deployed_nlos_used"] == 0
+    assert row["deployed_hint_los_as_nlos"] == 0 and row["deployed_hint_nlos_as_los"] == 0
+    assert row["deployed_rmse_m"] <= 1.1 * row["deployed_crlb_m"]

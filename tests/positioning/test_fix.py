@@ -57,7 +57,9 @@ def test_monte_carlo_rmse_of_the_los_fix_is_within_ten_percent_of_the_crlb(open_
     anchors = np.array([[5.0, 5.0], [40.0, 8.0], [30.0, 45.0], [8.0, 35.0], [50.0, 30.0]])
     tag = np.array([24.0, 22.0])
     for sigma in (0.1, 0.5, 1.0):
-        model = UwbErrorModel(los_sigma_m=sigma)
+        # The bound assumes Gaussian LOS noise: the ideal model's. (The realistic model's LOS
+        # multipath tail is measured against the bound by gcs positioning.)
+        model = UwbErrorModel.ideal(los_sigma_m=sigma)
         mc = monte_carlo_fix(
             open_floor, anchors, tag, model, Selection.ALL_LOS, np.random.default_rng(3), 4000
         )
@@ -135,7 +137,9 @@ def test_the_baseline_is_ordinary_least_squares_on_every_perimeter_range(paper):
 
     anchors = perimeter_anchors(paper)
     tag = np.array([55.0, 48.0])
-    model = UwbErrorModel(los_sigma_m=0.4, max_range_m=99.0, sensitivity_dbm=-np.inf)
+    model = UwbErrorModel(  # the paper's premise: an ideal receiver ranging the whole floor
+        los_sigma_m=0.4, max_range_m=99.0, sensitivity_dbm=-np.inf, decode_sensitivity_dbm=-np.inf
+    )
     meas = model.sample(link_geometry(paper, anchors, tag), np.random.default_rng(8), (200,))
     assert meas.valid.all() and meas.nlos.sum(axis=1).min() == 7
     used, los_count = select_anchors(meas.dis_m, meas.nlos_hint, Selection.ALL)
@@ -209,7 +213,7 @@ def test_an_enclosing_triple_avoids_the_flip_ambiguity(paper):
          [66.25, 48.25]]
     )  # fmt: skip
     tag = np.array([55.0, 48.0])
-    model = UwbErrorModel(los_sigma_m=0.6)
+    model = UwbErrorModel.ideal(los_sigma_m=0.6)  # the flip ambiguity alone, not wrong hints
     meas = model.sample(link_geometry(paper, anchors, tag), np.random.default_rng(10), (3000,))
     every = locate_batch(anchors, meas.dis_m, np.ones((3000, 6), bool), 0.6)
     raw, _ = select_anchors(meas.dis_m, meas.nlos_hint, Selection.NEAREST3)

@@ -42,7 +42,8 @@ def _collect(
     """Console bytes for ``seconds`` of the static stations, decoded and fed to a LiveNetwork
     that knows the stations at their ``registered`` positions (the first three fixed)."""
     nodes = {k + 1: NodeState(Role.ANCHOR, (x, y, BASE_HEIGHT_M)) for k, (x, y) in enumerate(truth)}
-    model = UwbErrorModel(los_sigma_m=SIGMA_M, max_range_m=world.spec.uwb.max_range_m)
+    # The ideal model: the solve's covariance assumes Gaussian LOS noise and an exact hint.
+    model = UwbErrorModel.ideal(los_sigma_m=SIGMA_M, max_range_m=world.spec.uwb.max_range_m)
     engine = ConsoleEngine(world, lambda t: nodes, model, base_rate_hz=5.0, seed=seed)
     net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M)
     for k, p in enumerate(registered):

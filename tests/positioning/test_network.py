@@ -28,6 +28,12 @@ from gcs.positioning.network_sim import (
 )
 from sim_vehicle.uwb_model import UwbErrorModel
 
+# The network solve's tests use the ideal UWB model (Gaussian LOS noise, the hint exact), on
+# which its CRLB and covariance are derived, and inject misclassified hints at known rates
+# themselves. Under the realistic model (sim_vehicle/uwb_model.py, docs/error_model.md) its
+# errors exceed these bounds: that is issue 11's cooperative-localisation work.
+IDEAL_PAPER = UwbErrorModel.ideal(max_range_m=40.0)
+
 SURVEYED = 3
 
 
@@ -101,7 +107,7 @@ def _scipy_solve(pairs, prior, prior_sigma, fixed, x0, loss="linear", f_scale=1.
 def test_plain_solve_matches_scipy_least_squares_on_the_same_problem(paper, lattice, links):
     k_total = len(lattice)
     rng = np.random.default_rng(1)
-    model = UwbErrorModel(los_sigma_m=0.1)
+    model = UwbErrorModel.ideal(los_sigma_m=0.1)
     ranges = station_ranges(links, model, rng, samples=5)
     pairs = ranges.summary(0.1)
     pairs = pairs.select(~_pair_nlos(pairs, links, k_total))  # all LOS
@@ -152,7 +158,9 @@ def test_misclassified_links_are_rejected_where_plain_least_squares_degrades(pap
     lattice, links = dense
     k_total = len(lattice)
     rng = np.random.default_rng(int(rate * 100))
-    ranges = station_ranges(links, UwbErrorModel(los_sigma_m=0.1), rng, 20, misclassified=rate)
+    ranges = station_ranges(
+        links, UwbErrorModel.ideal(los_sigma_m=0.1), rng, 20, misclassified=rate
+    )
     assert abs(ranges.misclassified_fraction - rate) < 0.05
     pairs = ranges.summary(0.1)
     nlos = _pair_nlos(pairs, links, k_total)
@@ -178,7 +186,7 @@ def test_misclassified_links_are_rejected_where_plain_least_squares_degrades(pap
 def test_warm_start_after_more_stations_land_gives_the_same_solution_faster(paper, lattice, links):
     k_total = len(lattice)
     rng = np.random.default_rng(3)
-    ranges = station_ranges(links, UwbErrorModel(los_sigma_m=0.1), rng, 20, misclassified=0.1)
+    ranges = station_ranges(links, UwbErrorModel.ideal(los_sigma_m=0.1), rng, 20, misclassified=0.1)
     pairs = ranges.summary(0.1)
     fixed = _fixed(k_total)
     sigma = drift_sigma(paper, lattice, 0.01)
@@ -271,7 +279,7 @@ def test_monte_carlo_of_the_all_los_solve_approaches_the_crlb_and_its_covariance
     los = ~links.nlos
     los_links = dataclasses.replace(links, i=links.i[los], j=links.j[los], links=links.links[los])
     sigma = 0.1
-    model = UwbErrorModel(los_sigma_m=sigma)
+    model = UwbErrorModel.ideal(los_sigma_m=sigma)
     fixed = _fixed(k_total)
     prior_sigma = np.where(fixed, np.inf, np.where(np.arange(k_total) % 2 == 0, 0.3, np.inf))
     bound = network_crlb(lattice, los_links.i, los_links.j, sigma, fixed, prior_sigma)
@@ -308,7 +316,11 @@ def test_monte_carlo_of_the_all_los_solve_approaches_the_crlb_and_its_covariance
 # ----- the acceptance figure --------------------------------------------------------------------
 def test_network_solve_beats_the_landing_chain_on_the_same_draws(paper):
     stations = lattice_stations(paper, 11.0)
-    out = station_rmse_comparison(paper, stations, sigma_m=1.0, trials=3, seed=5, samples=20)
+    # The scenario's (realistic) model. "Same draws" starts from the chain's fixes and lands
+    # in a local minimum when the chain has lost a station, so over 3 trials the comparison
+    # was seed luck (chain RMSE 8-22 m over seeds 5-7 on either model, 11-12 m over 40
+    # trials on both); 8 trials.
+    out = station_rmse_comparison(paper, stations, sigma_m=1.0, trials=8, seed=5, samples=20)
     assert out["network_same_draws_rmse_m"] < out["chain_rmse_m"]
     assert out["network_rmse_m"] < out["network_same_draws_rmse_m"]
     assert out["network_rmse_m"] < 2.0 * out["network_crlb_m"]

@@ -21,7 +21,7 @@ def make_engine(small_world: World) -> Callable[..., ConsoleEngine]:
     def make(**kwargs: float) -> ConsoleEngine:
         nodes = ScenarioNodes(small_world, scenario_base_stations(small_world))
         model_args = {
-            k: kwargs.pop(k) for k in ("los_sigma_m", "dropout_probability") if k in kwargs
+            k: kwargs.pop(k) for k in ("los_sigma_m", "dropout_probability", "ideal") if k in kwargs
         }
         return ConsoleEngine(small_world, nodes, error_model(**model_args), **kwargs)
 

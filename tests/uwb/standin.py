@@ -43,10 +43,11 @@ class StandInErrorModel:
         return StandInMeasurements(dis, fp, rx, crossed > 0)
 
 
-def error_model(**kwargs: float):
-    """The real UwbErrorModel if it is on this branch, else the stand-in."""
+def error_model(ideal: bool = False, **kwargs: float):
+    """The real UwbErrorModel if it is on this branch, else the stand-in. ``ideal``: the
+    model's ideal parameter set (the hint always right, no LOS bias), as the stand-in is."""
     try:
         from sim_vehicle.uwb_model import UwbErrorModel
     except ImportError:
         return StandInErrorModel(**kwargs)
-    return UwbErrorModel(**kwargs)
+    return UwbErrorModel.ideal(**kwargs) if ideal else UwbErrorModel(**kwargs)

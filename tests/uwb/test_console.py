@@ -22,7 +22,10 @@ from uwb_driver.protocols.nlink import NlinkDecoder
 
 
 def test_engine_sends_nodeframe3_for_tags_and_nodeframe2_for_base_stations(make_engine) -> None:
-    engine: ConsoleEngine = make_engine(los_sigma_m=0.0, tag_rate_hz=20.0, base_rate_hz=2.0)
+    # The ideal model: exact LOS ranges and an exact hint, so the framing can be checked.
+    engine: ConsoleEngine = make_engine(
+        ideal=True, los_sigma_m=0.0, tag_rate_hz=20.0, base_rate_hz=2.0
+    )
     decoder = NlinkDecoder()
     frames = []
     duration, tick = 10.0, engine.tick_s

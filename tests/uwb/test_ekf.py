@@ -116,15 +116,20 @@ def test_nlos_hint_inflates_measurement_noise() -> None:
     assert abs(b.range_m - 5.0) < abs(a.range_m - 5.0)  # a hinted range pulls far less
 
 
+@pytest.mark.parametrize("ideal", [True, False], ids=["ideal", "realistic"])
 @pytest.mark.parametrize("seed", range(4))
-def test_smooths_ranges_of_the_scenario_error_model_through_walls(seed: int) -> None:
+def test_smooths_ranges_of_the_scenario_error_model_through_walls(seed: int, ideal: bool) -> None:
     """A tag walking past the pillar of 'small': NLOS spikes are cut, the walk is smoother.
 
     A sustained NLOS stretch biases every range upward; no range-only filter can remove a
     mean bias, but the hinted ranges are down-weighted and the worst spikes do not get through.
+    With the realistic hint (wrong on some links both ways) an NLOS range hinted LOS gets full
+    weight, so the mean NLOS error is no longer always below the raw one, and the walk's RMSE
+    improves by less (seed 2: NLOS mean 1.19 vs 1.12 m raw, RMSE 0.68 vs 0.69 m); the spikes
+    are still cut and the filter never makes the walk worse.
     """
     world = load_world("small")
-    model = error_model()
+    model = error_model(ideal=ideal)
     rng = np.random.default_rng(seed)
     anchor = np.array([10.75, 4.0, 0.1])  # south of the pillar
     t = np.arange(0.0, 20.0, 0.05)
@@ -147,8 +152,10 @@ def test_smooths_ranges_of_the_scenario_error_model_through_walls(seed: int) -> 
     raw_spike = np.abs(m.dis_m - truth - bias)[nlos].max()
     est_spike = np.abs(est - truth - bias)[nlos].max()
     assert est_spike < 0.6 * raw_spike  # 0.15-0.45 over seeds 0-19
-    assert est_err[nlos].mean() <= raw_err[nlos].mean()
-    assert np.sqrt(np.mean(est_err[20:] ** 2)) < 0.85 * np.sqrt(np.mean(raw_err[20:] ** 2))
+    if ideal:
+        assert est_err[nlos].mean() <= raw_err[nlos].mean()
+    gain = 0.85 if ideal else 1.0
+    assert np.sqrt(np.mean(est_err[20:] ** 2)) < gain * np.sqrt(np.mean(raw_err[20:] ** 2))
 
 
 def test_bank_keys_links_by_unordered_pair_and_reads_frames() -> None:
