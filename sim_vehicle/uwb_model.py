@@ -798,12 +798,16 @@ class UwbErrorModel:
         extra = rng.exponential(self.nlos_fp_gap_per_obstacle_db, (trials, link.size))
         extra = (self.nlos_gap_offset_db + extra) * share
         dropout = rng.random((trials, m)) < self.dropout_probability
-        # LOS multipath (drawn last, so the ideal model keeps the draws above unchanged).
-        strong = rng.random((trials, m)) < self.multipath_probability
-        mp_gap = rng.exponential(self.multipath_gap_mean_db, (trials, m)) * strong
-        mp_bias = rng.exponential(self.multipath_bias_mean_m, (trials, m)) * strong
-        los_bias = rng.exponential(self.los_bias_mean_m, (trials, m)) + mp_bias
-        los_gap = np.clip(los_gap + mp_gap, 0.0, self.los_gap_max_db)
+        # LOS multipath, drawn last and only where its parameters are non-zero: the ideal
+        # model then consumes the generator exactly as the model before these sources did.
+        los_bias = np.zeros((trials, m))
+        if self.los_bias_mean_m > 0:
+            los_bias += rng.exponential(self.los_bias_mean_m, (trials, m))
+        if self.multipath_probability > 0:
+            strong = np.flatnonzero(rng.random(trials * m) < self.multipath_probability)
+            los_bias.reshape(-1)[strong] += rng.exponential(self.multipath_bias_mean_m, strong.size)
+            los_gap.reshape(-1)[strong] += rng.exponential(self.multipath_gap_mean_db, strong.size)
+        los_gap = np.clip(los_gap, 0.0, self.los_gap_max_db)
         nlos_gap = los_gap + self.nlos_gap_min_db + _sum_per_link(extra, link, m)
         fp = rx - np.where(nlos, nlos_gap, los_gap)
         with np.errstate(invalid="ignore"):

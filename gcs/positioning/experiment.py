@@ -313,7 +313,10 @@ def compare(
     baseline = np.asarray(baseline, dtype=float)
     base_links = link_geometry(world, baseline, tag)
     dep_links = link_geometry(world, deployed, tag)
-    streams = np.random.SeedSequence(seed).spawn(len(sigmas) + 1)
+    # One stream per σ and one for the floor map, then one per σ for the real receiver's
+    # draws: spawned children are fixed by their index, so the first ones (and with the ideal
+    # model every figure the comparison had before the real receiver) do not move.
+    streams = np.random.SeedSequence(seed).spawn(2 * len(sigmas) + 1)
     out = Comparison(
         report={},
         world=world,
@@ -323,7 +326,10 @@ def compare(
         nearest3=expected_nearest3(world, deployed, tag, model),
     )
     rows = []
-    for sigma, stream in zip(sigmas, streams[:-1], strict=True):
+    real_streams = streams[len(sigmas) + 1 :]
+    for sigma, stream, real_stream in zip(
+        sigmas, streams[: len(sigmas)], real_streams, strict=True
+    ):
         rng = np.random.default_rng(stream)
         mb = dataclasses.replace(baseline_model, los_sigma_m=sigma)
         md = dataclasses.replace(model, los_sigma_m=sigma)
@@ -339,7 +345,9 @@ def compare(
         )
         every_r, count_r = select_anchors(meas_r.dis_m, meas_r.nlos_hint, Selection.ALL)
         detour = score(baseline, tag, meas_r, every_r, count_r, sigma, robust=False)
-        meas_q = calibrated(md.sample(base_links, rng, (trials,)), cal)  # real receiver
+        meas_q = calibrated(  # the real receiver, on its own stream
+            md.sample(base_links, np.random.default_rng(real_stream), (trials,)), cal
+        )
         every_q, count_q = select_anchors(meas_q.dis_m, meas_q.nlos_hint, Selection.ALL)
         real = score(baseline, tag, meas_q, every_q, count_q, sigma, robust=False)
         real_robust = score(baseline, tag, meas_q, every_q, count_q, sigma, robust=True)
@@ -384,7 +392,7 @@ def compare(
         rows.append(row)
 
     floor_sigma = max(sigmas)
-    rng = np.random.default_rng(streams[-1])
+    rng = np.random.default_rng(streams[len(sigmas)])
     m = dataclasses.replace(model, los_sigma_m=floor_sigma)
     floor_hints: dict = {}
     out.floor_rmse, out.floor_crlb, out.floor_extent = floor_map(
