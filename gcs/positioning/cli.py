@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     for row in report["rows"]:
         print(
             f"  σ {row['sigma_m']:4.2f}            {_fmt(row['baseline_rmse_m'])}   "
-            f"{_fmt(row['baseline_robust_rmse_m'])}   {_fmt(row['baseline_detour_rmse_m'])} "
+            f"{_fmt(row['baseline_robust_rmse_m'])}   {_fmt(row['baseline_detour_rmse_fixed_m'])} "
             f"{_fmt(row['baseline_real_rmse_fixed_m'])}   "
             f"{_fmt(row['baseline_real_robust_rmse_fixed_m'])}      |"
             f"           {_fmt(row['deployed_rmse_m'])} {_fmt(row['deployed_crlb_m'])}     "
@@ -173,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"  real receiver: {last['baseline_real_ranges']:.1f} of 8 ranges arrive, "
         f"no fix in {100 * last['baseline_real_no_fix_fraction']:.0f} % of trials "
-        "(the real columns are over the trials with a fix)"
+        f"(detour: {100 * last['baseline_detour_no_fix_fraction']:.1f} %; the detour and real "
+        "columns are over the trials with a fix)"
     )
     print(
         f"  whole floor at σ = {report['floor']['sigma_m']:g} m: "
