@@ -391,3 +391,18 @@ def test_bad_material_names_the_obstacle_and_the_allowed_names(tmp_path):
         yaml.safe_dump({**spec, "material": "Brick", "obstacles": [{"rect": [10, 10, 11, 11]}]})
     )
     assert load_world(path).obstacle_materials == ["masonry"]
+
+
+def test_bundled_scenarios_carry_their_materials():
+    highrise = load_world("highrise")
+    names = [ob.name for ob in highrise.spec.obstacles]
+    materials = dict(zip(names, highrise.obstacle_materials, strict=True))
+    assert materials["core"] == "concrete" and highrise.exterior_material == "concrete"
+    assert all(materials[n] == "drywall" for n in names if n.startswith(("wall-", "part-")))
+    assert materials["cabinet-se"] == "metal" and materials["desk-sw"] == "wood"
+    for name in ("paper", "small"):
+        world = load_world(name)
+        assert set(world.obstacle_materials) == {"concrete"}
+    # A drywall partition of the highrise: its direct path is heard through it at office range.
+    links = link_geometry(highrise, np.array([10.0, 4.0]), np.array([16.0, 4.0]))  # part-s-1
+    assert links.nlos and UwbErrorModel().direct_path_detectable(links)
