@@ -75,7 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
         "sends its lidar's OBSTACLE_DISTANCE (72 sectors, body frame), either flavor",
     )
     p.add_argument(
-        "--drift", type=float, default=0.0, help="odometry drift, m/sqrt(s) while flying (0: off)"
+        "--drift",
+        type=float,
+        default=0.0,
+        help="extra odometry random walk, m/sqrt(s) while flying, on top of the scenario's "
+        "vehicle.nav_drift (0: none)",
+    )
+    p.add_argument(
+        "--ideal", action="store_true", help="no error sources: navigation without drift"
     )
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--stats-json", type=Path, help="write run statistics and summary as JSON")
@@ -201,6 +208,7 @@ class SimVehicleApp:
             key=self.key,
             physics_hz=args.physics_hz,
             drift_sigma=args.drift,
+            ideal=args.ideal,
             companion_compid=args.companion_lidar,
             obstacle_sensor=not args.no_obstacle_sensor,
             velocity_lag_s=args.velocity_lag,

@@ -15,8 +15,17 @@ A vehicle on the floor that is not commanded to climb does not slide. A step tha
 the airframe (radius r) within r of a wall, or carry it across one, is refused: the vehicle
 stays, its horizontal velocity drops to zero, and the contact is reported once per episode.
 
+Navigation (``sim_vehicle.nav_drift``, on by default from the scenario's ``vehicle.nav_drift``):
+each vehicle reports, and is controlled on, its drifting on-board estimate p̂ = p + e (and
+yaw ψ + ψ̃). Horizontal targets are held in that estimate frame, so the position loop is
+
+    v̂_cmd = v̂_ff + K_xy·(p̂_target − p̂),   v_cmd = R(−ψ̃) v̂_cmd / (1 + s)
+
+and a vehicle told to go to x ends where it thinks x is. Altitude is the range finder's: true.
+
 The true state for other tasks in the same loop (a simulated UWB console, evaluation) is
-:attr:`pos`, :attr:`motors` (armed), :meth:`on_ground_mask` and :attr:`sysids`.
+:attr:`pos`, :attr:`motors` (armed), :meth:`on_ground_mask` and :attr:`sysids`;
+:meth:`estimated_xy` is what the vehicles believe.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
+from sim_vehicle.nav_drift import DriftParams, NavDrift, rotate_scan
 from sim_vehicle.protocol import FieldLayout, mavlink
 from sim_vehicle.vehicle import Vehicle
 from sim_vehicle.world import ScenarioError, SensorSpec, World, wedge_minima
@@ -113,6 +123,7 @@ class Fleet:
         key: bytes | None = None,
         physics_hz: float = 50.0,
         drift_sigma: float = 0.0,
+        ideal: bool = False,
         companion_compid: int | None = None,
         obstacle_sensor: bool = True,
         velocity_lag_s: float = 0.0,
@@ -149,8 +160,17 @@ class Fleet:
         self.v_down_limit = np.full(n, v.descent_rate_m_s)
         self.in_contact = np.zeros(n, dtype=bool)
         self.distance = np.zeros(n)
-        self.drift_sigma = drift_sigma
-        self.drift = np.zeros((n, 3))
+        # The drift's own generator: turning it on or off leaves every other draw unchanged.
+        spec_drift = None if ideal else self.spec.vehicle.nav_drift
+        params = spec_drift.params() if spec_drift is not None else DriftParams(0, 0, 0, 0)
+        if drift_sigma > 0:  # --drift: an extra time random walk while airborne, m/√s
+            params = DriftParams(
+                params.distance_fraction,
+                params.walk_m_per_sqrt_m,
+                params.heading_deg_per_sqrt_min,
+                drift_sigma,
+            )
+        self.nav = NavDrift(n, params, np.random.default_rng([seed, 7]))
         self.ekf_ready_at = np.zeros(n)
         self.home_amsl_m = HOME_AMSL_M
         self.outbox: list[tuple[int, bytes]] = []
@@ -250,10 +270,19 @@ class Fleet:
             self._builders[self.stream_ids[row]](due)
 
     # ----- frames -----------------------------------------------------------------------------
+    def estimated_xy(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """The vehicles' own horizontal position estimates p̂ (k, 2), scenario frame."""
+        return self.pos[idx, :2] + self.nav.error[idx]
+
+    def estimated_yaw(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return self.yaw[idx] + self.nav.heading[idx]
+
     def local_ned(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Estimated position and velocity (k, 3) in each vehicle's local NED frame."""
-        p = self.pos[idx] + self.drift[idx]
-        v = self.vel[idx]
+        p = self.pos[idx].copy()
+        p[:, :2] = self.estimated_xy(idx)
+        v = self.vel[idx].copy()
+        v[:, :2] = self.nav.to_estimate(v[:, :2], idx)
         o = self.origin[idx]
         pos = np.stack([p[:, 1] - o[:, 1], p[:, 0] - o[:, 0], -p[:, 2]], axis=1)
         vel = np.stack([v[:, 1], v[:, 0], -v[:, 2]], axis=1)
@@ -284,15 +313,20 @@ class Fleet:
         self._reset_limits(i)
         self.pos_ctrl_xy[i] = True
         self.pos_ctrl_z[i] = False
-        self.tgt_pos[i] = self.pos[i]
+        self._hold_here(i)
         self.tgt_vel[i] = 0.0
+
+    def _hold_here(self, i: int) -> None:
+        """Target the vehicle's own estimate (x, y in the estimate frame) and true height."""
+        self.tgt_pos[i, :2] = self.pos[i, :2] + self.nav.error[i]
+        self.tgt_pos[i, 2] = self.pos[i, 2]
 
     def control_hold(self, i: int) -> None:
         self._reset_limits(i)
         self.pos_ctrl_xy[i] = self.pos_ctrl_z[i] = True
-        self.tgt_pos[i] = self.pos[i]
+        self._hold_here(i)
         self.tgt_vel[i] = 0.0
-        self.yaw_target[i] = self.yaw[i]
+        self.yaw_target[i] = self.yaw[i] + self.nav.heading[i]
 
     def control_takeoff(self, i: int, altitude: float, climb: float) -> None:
         self.control_hold(i)
@@ -321,8 +355,8 @@ class Fleet:
             self.pos_ctrl_xy[i] = self.pos_ctrl_z[i] = False
         else:
             x0, y0 = self.origin[i]
-            target = np.array([x0 + pos_ned[1], y0 + pos_ned[0], -pos_ned[2]])
-            self.tgt_pos[i] = target - self.drift[i]  # the estimate, not the truth, must arrive
+            # In the estimate frame: the estimate, not the truth, must arrive.
+            self.tgt_pos[i] = (x0 + pos_ned[1], y0 + pos_ned[0], -pos_ned[2])
             self.pos_ctrl_xy[i] = self.pos_ctrl_z[i] = True
         if yaw is not None:
             self.yaw_target[i] = yaw
@@ -361,9 +395,12 @@ class Fleet:
         p, v = self.pos, self.vel
         cmd = self.tgt_vel.copy()
         err = self.tgt_pos - p
+        err[:, :2] -= self.nav.error  # horizontal control acts on the estimate p̂
         cmd[:, :2] += np.where(self.pos_ctrl_xy[:, None], KP_XY * err[:, :2], 0.0)
         cmd[:, 2] += np.where(self.pos_ctrl_z, KP_Z * err[:, 2], 0.0)
         cmd[:, :2] = limit_norm(cmd[:, :2], self.v_xy_limit)
+        if self.nav.active:  # the drifted frame's velocity, flown in truth
+            cmd[:, :2] = self.nav.to_truth(cmd[:, :2])
         cmd[:, 2] = np.clip(cmd[:, 2], -self.v_down_limit, self.v_up_limit)
         grounded = p[:, 2] <= GROUND_EPS
         resting = grounded & ((cmd[:, 2] <= CLIMB_THRESHOLD) | ~self.motors)
@@ -376,11 +413,8 @@ class Fleet:
         self._walls(p, new_p, new_v)
         self.acc = (new_v - v) / dt
         self.distance += np.linalg.norm(new_p - p, axis=1)
-        if self.drift_sigma > 0:
-            airborne = ~grounded
-            noise = self.rng.normal(0.0, self.drift_sigma * math.sqrt(dt), (int(airborne.sum()), 2))
-            self.drift[airborne, :2] += noise
-        dyaw = (self.yaw_target - self.yaw + math.pi) % (2 * math.pi) - math.pi
+        self.nav.step(p[:, :2], new_p[:, :2], ~grounded, dt)
+        dyaw = (self.yaw_target - self.estimated_yaw() + math.pi) % (2 * math.pi) - math.pi
         self.yaw += np.clip(dyaw, -math.pi / 2 * dt, math.pi / 2 * dt)
         self.pos, self.vel = new_p, new_v
         self.time = (self.ticks + 1) * dt
@@ -440,12 +474,13 @@ class Fleet:
     def _send_attitude(self, idx: np.ndarray) -> None:
         a = self.acc[idx]
         yaw = self.yaw[idx]
-        a_n, a_e = a[:, 1], a[:, 0]
+        a_n, a_e = a[:, 1], a[:, 0]  # roll and pitch from the true motion
         fwd = a_n * np.cos(yaw) + a_e * np.sin(yaw)
         right = -a_n * np.sin(yaw) + a_e * np.cos(yaw)
         pitch = -np.arctan2(fwd, 9.81)
         roll = np.arctan2(right, 9.81)
-        yaw_wrapped = (yaw + math.pi) % (2 * math.pi) - math.pi
+        yaw_est = self.estimated_yaw(idx)
+        yaw_wrapped = (yaw_est + math.pi) % (2 * math.pi) - math.pi
         t = self._boot_ms()
         for k, i in enumerate(idx):
             self.vehicles[i].send_fields(
@@ -457,10 +492,10 @@ class Fleet:
         idx = idx[self.position_valid_mask(idx)]
         if idx.size == 0:
             return
-        p = self.pos[idx] + self.drift[idx]
-        lat, lon = self.geodetic(p[:, :2])
+        p = self.pos[idx]
+        lat, lon = self.geodetic(self.estimated_xy(idx))
         _, vel = self.local_ned(idx)
-        hdg = (np.degrees(self.yaw[idx]) % 360 * 100).astype(int)
+        hdg = (np.degrees(self.estimated_yaw(idx)) % 360 * 100).astype(int)
         t = self._boot_ms()
         for k, i in enumerate(idx):
             z = float(p[k, 2])
@@ -482,7 +517,7 @@ class Fleet:
 
     def _send_gps_raw(self, idx: np.ndarray) -> None:
         valid = self.position_valid_mask(idx)
-        lat, lon = self.geodetic(self.pos[idx, :2] + self.drift[idx, :2])
+        lat, lon = self.geodetic(self.estimated_xy(idx))
         t = int(self.time * 1e6)
         for k, i in enumerate(idx):
             fix = 3 if valid[k] else 0
@@ -513,7 +548,9 @@ class Fleet:
 
     def _send_obstacle_distance(self, idx: np.ndarray) -> None:
         sensor = self.spec.sensor
-        ranges = self.scan(idx)
+        ranges = self.scan(idx)  # from the true pose, along true bearings
+        if self.nav.active:  # reported in the drifted frame: bearings off by ψ̃
+            ranges = rotate_scan(ranges, self.nav.heading[idx], math.radians(sensor.increment_deg))
         min_cm, max_cm = round(sensor.min_range_m * 100), round(sensor.max_range_m * 100)
         distances = obstacle_distance_cm(ranges, sensor)
         inc = sensor.increment_deg

@@ -625,6 +625,9 @@ class Vehicle:
             "armed": self.armed,
             "position": [round(x, 3), round(y, 3), round(z, 3)],
             "distance_m": round(float(f.distance[self.index]), 3),
+            # The on-board estimate's error (estimate − truth), m: for evaluation only.
+            "nav_error_m": [round(float(c), 3) for c in f.nav.error[self.index]],
+            "heading_error_deg": round(math.degrees(float(f.nav.heading[self.index])), 3),
             "collisions": self.collisions,
             "rx": self.rx,
             "tx": self.encoder.sent,

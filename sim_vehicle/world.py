@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 import shapely
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from scipy import ndimage
 from shapely.validation import explain_validity
 
 from . import kernels
+from .nav_drift import DriftParams
 
 Point = tuple[float, float]
 
@@ -82,6 +83,31 @@ class StartBoxSpec(_Strict):
         return self
 
 
+class NavDriftSpec(_Strict):
+    """The on-board navigation drift (``sim_vehicle.nav_drift``; docs/navigation.md)."""
+
+    distance_fraction: float = Field(
+        0.01, ge=0, le=0.2, description="σ of each vehicle's scale-factor error (1 = 100 %)."
+    )
+    walk_m_per_sqrt_m: float = Field(
+        0.02, ge=0, le=1.0, description="Position random walk per √m flown, m/√m."
+    )
+    heading_deg_per_sqrt_min: float = Field(
+        0.5, ge=0, le=30.0, description="Heading random walk while airborne, °/√min."
+    )
+    time_walk_m_per_sqrt_s: float = Field(
+        0.0, ge=0, le=1.0, description="Position random walk per √s airborne, m/√s."
+    )
+
+    def params(self) -> DriftParams:
+        return DriftParams(
+            self.distance_fraction,
+            self.walk_m_per_sqrt_m,
+            self.heading_deg_per_sqrt_min,
+            self.time_walk_m_per_sqrt_s,
+        )
+
+
 class VehicleSpec(_Strict):
     """What each multirotor can physically do."""
 
@@ -91,6 +117,22 @@ class VehicleSpec(_Strict):
     takeoff_altitude_m: float = Field(1.5, gt=0, description="Flight altitude above floor, m.")
     climb_rate_m_s: float = Field(1.0, gt=0, description="Takeoff climb rate, m/s.")
     descent_rate_m_s: float = Field(0.7, gt=0, description="Landing descent rate, m/s.")
+    nav_drift: NavDriftSpec | None = Field(
+        default_factory=NavDriftSpec,
+        description="On-board navigation drift; 'none' for ideal navigation.",
+    )
+
+    @field_validator("nav_drift", mode="before")
+    @classmethod
+    def _none_is_ideal(cls, value: object) -> object:
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "off")):
+            return None
+        if isinstance(value, str | bool | int | float):
+            raise ValueError(
+                f"{value!r}: expected 'none' or a mapping of distance_fraction, "
+                "walk_m_per_sqrt_m, heading_deg_per_sqrt_min, time_walk_m_per_sqrt_s"
+            )
+        return value
 
 
 class SensorSpec(_Strict):

@@ -187,8 +187,10 @@ def test_position_setpoint_flies_to_the_local_target() -> None:
         b.run(0.1)
     (*_, lpn) = b.take("LOCAL_POSITION_NED")
     assert (lpn.x, lpn.y, lpn.z) == pytest.approx((-3.0, 2.0, -2.0), abs=0.05)
+    # The vehicle ends where it thinks the target is: truth = target − its drift error.
     x0, y0 = b.fleet.origin[0]
-    assert b.fleet.pos[0] == pytest.approx((x0 + 2.0, y0 - 3.0, 2.0), abs=0.05)
+    ex, ey = b.fleet.nav.error[0]
+    assert b.fleet.pos[0] == pytest.approx((x0 + 2.0 - ex, y0 - 3.0 - ey, 2.0), abs=0.05)
 
 
 def test_ardupilot_request_data_stream_and_set_mode_message() -> None:
@@ -233,7 +235,9 @@ def test_ardupilot_auto_disarms_when_not_taking_off() -> None:
 
 
 @pytest.mark.parametrize("drift", [0.0, 0.05])
-def test_odometry_drift_model_is_off_by_default(drift: float) -> None:
+def test_odometry_time_walk_is_off_by_default(drift: float) -> None:
+    """--drift adds a random walk per √s aloft; without it a hovering vehicle (no distance
+    flown) keeps an exact estimate, the scenario's distance-driven drift notwithstanding."""
     b = Bench(count=1, drift=drift)
     b.command(1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     b.command(1, M.MAV_CMD_NAV_TAKEOFF)

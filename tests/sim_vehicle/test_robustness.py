@@ -169,6 +169,7 @@ def test_walls_stop_the_vehicle_and_count_as_collision(start_sim, open_gcs) -> N
         f"udpout:127.0.0.1:{port}",
         "--speedup",
         SPEEDUP,
+        "--ideal",  # the reported stop is compared with the wall's true place
     )
     gcs.wait_heartbeat(1)
     gcs.start_heartbeats(SPEEDUP)
