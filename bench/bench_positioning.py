@@ -2,6 +2,9 @@
 the UWB model: geometry of links (chords through material, detours around it) for new end
 points, for a console step of standing nodes, for a floor-map chunk; drawing trials from it.
 
+The UWB-aided vehicle position (``gcs.positioning.aided``): its cost per fused range (one
+odometry predict and one gated range update), beside the tag EKF's and the bare numpy update's.
+
 Ratios are measured in the same run: the batched solver against scipy's ``least_squares`` on
 the same problems, and the EKF (filterpy predict + scalar update with gating) against the
 bare numpy arithmetic of one scalar update, which bounds what the bookkeeping costs.
@@ -13,6 +16,7 @@ import time
 
 import numpy as np
 
+from gcs.positioning.aided import AidedPosition
 from gcs.positioning.fix import locate, locate_batch
 from gcs.positioning.tracking import TagTracker
 from sim_vehicle.uwb_model import UwbErrorModel, link_geometry
@@ -73,6 +77,17 @@ def run() -> dict[str, object]:
 
     bare_rate = _rate(n_updates, bare)
 
+    aided = AidedPosition()
+    odometry = truth + np.array([0.3, -0.2])  # a drifted report
+
+    def fuse() -> None:
+        for k in range(n_updates):
+            aided.predict(odometry, k * 0.01)
+            aided.update_range(slant[k], anchors[k % 4], (0.0025, 0.0, 0.0025), 1.5)
+
+    slant = np.hypot(ranges, 1.5)  # the same links seen from 1.5 m up
+    aided_rate = _rate(n_updates, fuse)
+
     world = load_world("paper")
     model = UwbErrorModel()
     free = rng.uniform(0, 70, size=(20_000, 2))
@@ -103,6 +118,10 @@ def run() -> dict[str, object]:
         "ekf_updates_per_s": ekf_rate,
         "bare_numpy_updates_per_s": bare_rate,
         "ekf_vs_bare_numpy_ratio": ekf_rate / bare_rate,
+        "aided_position_ranges_per_s (predict + gated update)": aided_rate,
+        "aided_position_us_per_range": 1e6 / aided_rate,
+        "aided_vs_tag_ekf_speedup": aided_rate / ekf_rate,
+        "aided_vs_bare_numpy_speedup": aided_rate / bare_rate,
         "measure_ranges_per_s (paper, all end points new)": measure_rate,
         "console_steps_per_s (80 nodes, 6320 links)": step_rate,
         "floor_map_links_per_s (70 anchors x 2000 cells)": floor_rate,

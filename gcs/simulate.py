@@ -9,6 +9,19 @@ Sensing: by default the scenario's ray scan (OBSTACLE_DISTANCE, 72 sectors of 5�
 DISTANCE_SENSOR: the least range in each of P wedges of 360°/P (``sim_vehicle.world.
 wedge_minima``), which the engine takes as the live ground station does (``gcs.scans``).
 
+Navigation drift (``sim_vehicle.nav_drift``, the scenario's ``vehicle.nav_drift``, on by
+default): each vehicle's position as the engine knows it is its drifting on-board estimate, its
+scans are reported in its drifted frame and its velocity commands are flown rotated by its
+heading error, exactly as sim_vehicle's vehicles do over MAVLink. Stations are registered
+where the engine believes they landed; the cover (``los3_fraction``) is scored on where they
+truly are. :func:`ideal_world` turns the drift off.
+
+UWB-aided positions (with drift on): as the live ground station does, each flying vehicle's
+position used by the law and the planner is its odometry fused with its own UWB node's ranges
+to the landed stations (``gcs.positioning.aided``), measured through sim_vehicle's UWB error
+model at the console's NodeFrame2 rate against the truth; a station is registered at its
+fused position, and its covariance goes with it as that anchor's uncertainty.
+
 Faults (:class:`Faults`, off by default): base stations retired at a time or once deployed,
 and vehicles lost at random times (they land where they are and never answer again). They are
 drawn from a random generator of their own, so a run without faults is unchanged.
@@ -26,10 +39,12 @@ import shapely
 
 from sim_vehicle.dynamics import Limits, step_velocity_tracking
 from sim_vehicle.kernels import close_pairs
+from sim_vehicle.nav_drift import NavDrift, rotate_scan
 from sim_vehicle.world import World, wedge_minima
 
 from . import metrics, repair
 from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
+from .positioning.aided import MODULE_HEIGHT_M, AidedPosition
 from .scans import sector_map
 from .scenario import Mission, mission_of
 
@@ -37,6 +52,11 @@ DT = 0.1  # s: the law and setpoint rate, 10 Hz as over MAVLink
 SNAPSHOT_TIMES = (10.0, 20.0, 40.0, 50.0, 60.0)  # the paper's Fig. 2 panels
 ALTITUDE_GAIN = 1.5  # 1/s: altitude hold while flying
 LANDING_CONFIRM_S = 2.0  # touchdown to disarmed, as PX4's COM_DISARM_LAND default
+RANGE_EVERY = 2  # law steps between a vehicle's UWB reports: 5 Hz, sim_vehicle's NodeFrame2
+RANGES_PER_REPORT = 12  # nearest stations fused per report (a LinkTrack frame lists all)
+PEER_RANGE_M = 4.0  # ranges to other flying vehicles fused within this (their separation)
+PEER_COV_FACTOR = 3.0
+NLOS_GAP_DB = 6.0  # the receiver's hint: rx − fp > 6 dB
 _AIRBORNE = in_phases(*AIRBORNE)  # by phase code
 
 
@@ -73,10 +93,18 @@ class Snapshot:
 @dataclass
 class SimulationResult:
     summary: dict[str, object]
-    base_stations: np.ndarray  # (K, 2) in landing order
+    base_stations: np.ndarray  # (K, 2) in landing order, where they truly landed
     snapshots: list[Snapshot] = field(default_factory=list)
     trajectories: np.ndarray | None = None  # (T, N, 2) sampled at 1 Hz
     engine: DeploymentEngine | None = None
+    registered_stations: np.ndarray | None = None  # (K, 2) where the engine believes they are
+
+
+def ideal_world(world: World) -> World:
+    """The same scenario with ideal navigation (``vehicle.nav_drift: none``)."""
+    spec = world.spec
+    vehicle = spec.vehicle.model_copy(update={"nav_drift": None})
+    return World(spec.model_copy(update={"vehicle": vehicle}), world.label)
 
 
 def simulate(
@@ -120,6 +148,11 @@ def simulate(
         spec.vehicle.descent_rate_m_s,
     )
     engine = DeploymentEngine(mission, start)
+    drift = spec.vehicle.nav_drift
+    # Its own generator (as sim_vehicle's fleet): drift on or off leaves every other draw.
+    nav = NavDrift(n, drift.params() if drift else None, np.random.default_rng([seed, 7]))
+    increment = math.radians(spec.sensor.increment_deg)
+    aiding = _UwbAiding(world, n, seed) if nav.active else None
     body = spec.vehicle.body_radius_m
     scan_every = max(1, round(1.0 / (spec.sensor.rate_hz * DT)))
     proximity = None
@@ -185,16 +218,23 @@ def simulate(
             struck.retired += chosen
             struck.times.append(t)
         airborne = _AIRBORNE[engine.code] & ~confirmed
+        known = pos[:, :2] + nav.error  # what the vehicles report: their own estimates
+        known_vel = nav.to_estimate(vel[:, :2]) if nav.active else vel[:, :2]
+        if aiding is not None:  # the ground station's fusion of odometry and UWB ranges
+            aloft = np.flatnonzero(airborne & (pos[:, 2] > 0.05) & ~landing)
+            known = aiding.step(t, known, known_vel, pos, aloft, engine, step % RANGE_EVERY == 0)
         if step % scan_every == 1 or scan_every == 1:
             scanning = np.nonzero(airborne & (pos[:, 2] > 0.05))[0]
-            ranges = world.scan(pos[scanning, :2])
+            ranges = world.scan(pos[scanning, :2])  # from the true pose
+            if nav.active:  # reported in each vehicle's drifted frame
+                ranges = rotate_scan(ranges, nav.heading[scanning], increment)
             localized = None
             if proximity is not None:
                 wedges = wedge_minima(ranges, spec.sensor.increment_deg, proximity_sectors)
                 ranges = proximity.apply(wedges, spec.sensor.max_range_m)
                 localized = np.full(len(scanning), proximity.localized)
-            engine.observe_scans(scanning, pos[scanning, :2], ranges, localized)
-        commands = engine.step(t, pos[:, :2], vel[:, :2], DT)
+            engine.observe_scans(scanning, known[scanning], ranges, localized)
+        commands = engine.step(t, known, known_vel, DT)
         landing[commands.land] = True
         if commands.take_off:  # re-launched for a repair: it flies again
             landing[commands.take_off] = False
@@ -202,6 +242,8 @@ def simulate(
             touchdown_at[commands.take_off] = np.nan
         steer = ~np.isnan(commands.velocity[:, 0]) & ~landing
         v_cmd[:, :2] = np.where(steer[:, None], commands.velocity, 0.0)
+        if nav.active:  # a setpoint in the drifted frame, flown in truth
+            v_cmd[:, :2] = nav.to_truth(v_cmd[:, :2])
         v_cmd[:, 2] = np.where(
             steer, ALTITUDE_GAIN * (altitude - pos[:, 2]), np.where(landing, -limits.v_down, 0.0)
         )
@@ -217,6 +259,7 @@ def simulate(
             pos[contact] = old[contact]
             vel[contact] = 0.0
             inside[contact] = shapely.contains_xy(world.area, pos[contact, 0], pos[contact, 1])
+        nav.step(old[:, :2], pos[:, :2], flying, DT)
         if flying.any():
             min_clear = min(min_clear, float(clear[flying].min()))
         now_outside = flying & ~inside
@@ -237,7 +280,10 @@ def simulate(
             ready = landing & ~confirmed & (t - touchdown_at >= LANDING_CONFIRM_S)
             for uav in np.nonzero(ready)[0]:
                 confirmed[uav] = True
-                engine.on_landed(int(uav), pos[uav, :2].copy(), t)
+                where = pos[uav, :2] + nav.error[uav]
+                if aiding is not None:  # registered at its fused position
+                    where = aiding.land(int(uav), where)
+                engine.on_landed(int(uav), where, t)
         if pending_snaps and t >= pending_snaps[0] - 1e-9:
             pending_snaps.pop(0)
             snapshots.append(_snapshot(t, pos, engine))
@@ -251,8 +297,11 @@ def simulate(
             break
     snapshots.append(_snapshot(t, pos, engine))
     wall = time.perf_counter() - wall_start
-    stations = np.array([s.position for s in engine.stations]).reshape(-1, 2)
+    registered = np.array([s.position for s in engine.stations]).reshape(-1, 2)
+    # Scored where the stations truly are (a landed vehicle does not move).
+    stations = np.array([pos[s.uav, :2] for s in engine.stations]).reshape(-1, 2)
     cover = metrics.cover_summary(world, stations)
+    station_error = np.linalg.norm(registered - stations, axis=1)
     reached = cover["los3_fraction"] == 1.0 and cover["localizable"]
     summary: dict[str, object] = {
         "scenario": spec.name,
@@ -275,13 +324,127 @@ def simulate(
         "uncovered_cells": cover["uncovered_cells"],
         "belief_cover_fraction": round(engine.belief_cover_fraction(), 4),
         "relay_edges": len(metrics.relay_edges(world, stations, mission.law.relay_distance_m)),
+        "nav_drift": drift is not None,
+        # Registered (believed) station positions against the truth, m.
+        "registered_station_rmse_m": _rms(station_error),
+        "registered_station_max_error_m": _max(station_error),
         "simulated_time_s": round(t, 2),
         "wall_time_s": round(wall, 3),
         "realtime_factor": round(t / wall, 1),
     }
     if faults.active:
         summary.update(_fault_summary(engine, struck, cover, t))
-    return SimulationResult(summary, stations, snapshots, np.array(trajectory), engine)
+    return SimulationResult(
+        summary, stations, snapshots, np.array(trajectory), engine, registered_stations=registered
+    )
+
+
+class _UwbAiding:
+    """The headless counterpart of the live ground station's UWB-aided vehicle positions."""
+
+    def __init__(self, world: World, n: int, seed: int) -> None:
+        from sim_vehicle.uwb_model import UwbErrorModel
+
+        self.world = world
+        self.model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+        self.rng = np.random.default_rng([seed, 11])  # its own: no other draw moves
+        self.filters = [AidedPosition() for _ in range(n)]
+        self.cov: dict[int, tuple[float, float, float]] = {}  # a station's, by vehicle
+        self.ranges = 0
+
+    def step(
+        self,
+        t: float,
+        odometry: np.ndarray,
+        velocity: np.ndarray,
+        truth: np.ndarray,
+        aloft: np.ndarray,
+        engine: DeploymentEngine,
+        ranging: bool,
+    ) -> np.ndarray:
+        """Predict every vehicle aloft with its odometry, fuse its ranges when it reports;
+        return the positions the engine uses (fused aloft, odometry-based on the ground)."""
+        known = odometry.copy()
+        for i in range(len(self.filters)):
+            f = self.filters[i]
+            f.predict(odometry[i], t, velocity[i])
+            known[i] = f.position()
+        stations = [(s.uav, s.position) for s in engine.stations]
+        if not (ranging and aloft.size and stations):
+            return known
+        uavs = np.array([u for u, _ in stations])
+        where = np.array([p for _, p in stations], dtype=float).reshape(-1, 2)
+        d = np.linalg.norm(known[aloft, None, :] - where[None], axis=2)
+        k = min(RANGES_PER_REPORT, len(stations))
+        near = np.argsort(d, axis=1)[:, :k]
+        rows = np.repeat(aloft, k)
+        cols = near.reshape(-1)
+        a = np.column_stack([truth[rows, :2], truth[rows, 2] + MODULE_HEIGHT_M])
+        b = np.column_stack([truth[uavs[cols], :2], np.full(len(cols), MODULE_HEIGHT_M)])
+        m = self.model.measure(self.world, a, b, self.rng)
+        dis = np.asarray(m.dis_m, dtype=float).reshape(-1)
+        nlos = (np.asarray(m.rx_rssi_dbm) - np.asarray(m.fp_rssi_dbm)).reshape(-1) > NLOS_GAP_DB
+        zero = (0.0, 0.0, 0.0)
+        for j in np.flatnonzero(np.isfinite(dis)).tolist():
+            i, c = int(rows[j]), int(cols[j])
+            self.filters[i].update_range(
+                dis[j], where[c], self.cov.get(int(uavs[c]), zero), float(truth[i, 2]), nlos[j]
+            )
+            self.ranges += 1
+        self._peers(known, truth, aloft)
+        for i in aloft.tolist():
+            known[i] = self.filters[i].position()
+        return known
+
+    def _peers(self, known: np.ndarray, truth: np.ndarray, aloft: np.ndarray) -> None:
+        """Ranges between close flying vehicles, each fused by both ends against the other's
+        fused position and covariance: what keeps neighbours' relative positions right."""
+        if aloft.size < 2:
+            return
+        pairs = close_pair_list(known, aloft, PEER_RANGE_M)
+        if not pairs.size:
+            return
+        a = np.column_stack([truth[pairs[:, 0], :2], truth[pairs[:, 0], 2] + MODULE_HEIGHT_M])
+        b = np.column_stack([truth[pairs[:, 1], :2], truth[pairs[:, 1], 2] + MODULE_HEIGHT_M])
+        m = self.model.measure(self.world, a, b, self.rng)
+        dis = np.asarray(m.dis_m, dtype=float).reshape(-1)
+        nlos = (np.asarray(m.rx_rssi_dbm) - np.asarray(m.fp_rssi_dbm)).reshape(-1) > NLOS_GAP_DB
+        for j in np.flatnonzero(np.isfinite(dis)).tolist():
+            i, k = int(pairs[j, 0]), int(pairs[j, 1])
+            fi, fk = self.filters[i], self.filters[k]
+            pi, pk = fi.position(), fk.position()  # both ends see the same exchange
+            # The two estimates get correlated by such exchanges, which a per-vehicle filter
+            # cannot track: the peer's covariance counts PEER_COV_FACTOR times (as covariance
+            # intersection's weights would), so the filter does not grow overconfident.
+            ci = tuple(c * PEER_COV_FACTOR for c in fi.P)
+            ck = tuple(c * PEER_COV_FACTOR for c in fk.P)
+            dz = float(truth[i, 2] - truth[k, 2])
+            fi.update_range(dis[j], pk, ck, dz, nlos[j])
+            fk.update_range(dis[j], pi, ci, dz, nlos[j])
+            self.ranges += 2
+
+    def land(self, uav: int, odometry: np.ndarray) -> np.ndarray:
+        """A station registered: its fused position; its covariance kept as the anchor's."""
+        f = self.filters[uav]
+        pxx, pxy, pyy = f.P
+        self.cov[uav] = (pxx, pxy, pyy)
+        return f.position(odometry)
+
+
+def close_pair_list(xy: np.ndarray, idx: np.ndarray, radius: float) -> np.ndarray:
+    """Pairs (m, 2) of rows of ``idx`` whose points ``xy`` are within ``radius``, i < j."""
+    pts = xy[idx]
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    i, j = np.nonzero(np.triu(d < radius, 1))
+    return np.column_stack([idx[i], idx[j]])
+
+
+def _rms(values: np.ndarray) -> float | None:
+    return round(float(np.sqrt(np.mean(values**2))), 3) if values.size else None
+
+
+def _max(values: np.ndarray) -> float | None:
+    return round(float(values.max()), 3) if values.size else None
 
 
 def _fault_summary(

@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     seeds.add_argument("--seeds", metavar="A-B", type=_seed_range, help="sweep seeds A..B")
     parser.add_argument("--uavs", type=int, help="number of UAVs (default: the scenario's)")
     parser.add_argument(
+        "--ideal", action="store_true", help="no error sources (navigation without drift)"
+    )
+    parser.add_argument(
         "--proximity-sectors",
         metavar="P",
         type=int,
@@ -129,11 +132,20 @@ def _seed_range(text: str) -> list[int]:
     return list(range(first, last + 1))
 
 
+def _world(args: argparse.Namespace, ref: str):
+    world = load_world(ref)
+    if getattr(args, "ideal", False):
+        from .simulate import ideal_world
+
+        world = ideal_world(world)
+    return world
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds:
-        worlds = [load_world(ref) for ref in args.scenario.split(",")]  # validate first
+        worlds = [_world(args, ref) for ref in args.scenario.split(",")]  # validate first
         return _sweep(args, worlds)
-    world = load_world(args.scenario)  # validate before any work
+    world = _world(args, args.scenario)  # validate before any work
     result = _simulate_with_progress(
         world, args.seed, args.uavs, args.proximity_sectors, _faults(args)
     )
