@@ -41,12 +41,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     from . import web
 
+    parser.add_argument(
+        "--ideal", action="store_true", help="no error sources (vehicle.nav_drift: none)"
+    )
     web.add_arguments(parser)
 
 
-def demo_scenario(ref: str, out: Path) -> Path:
-    """The scenario with a walking tag: the paper's standing tag is given PAPER_WALK."""
+def demo_scenario(ref: str, out: Path, ideal: bool = False) -> Path:
+    """The scenario with a walking tag: the paper's standing tag is given PAPER_WALK;
+    ``ideal``: with ``vehicle.nav_drift: none``."""
     raw, _label = read_scenario_file(ref)
+    if ideal:
+        raw = dict(raw)
+        raw["vehicle"] = {**raw.get("vehicle", {}), "nav_drift": "none"}
     world = load_world(ref)
     if world.spec.name == "paper":
         path = np.array(PAPER_WALK, dtype=float)
@@ -110,10 +117,40 @@ def _network_truth(summary_path: Path, summary: dict, stats_path: Path) -> None:
         )
 
 
+def _cover_truth(summary_path: Path, summary: dict, stats_path: Path, run_dir: Path, world) -> None:
+    """The cover on the stations' true positions (the simulator's stats: evaluation only),
+    and the vehicles' navigation error at the end, into summary.json's ``truth``."""
+    from . import metrics
+    from .rundir import write_json
+
+    stations_path = run_dir / "base_stations.json"
+    if not stats_path.exists() or not stations_path.exists():
+        return
+    stats = json.loads(stats_path.read_text())
+    truth = {v["sysid"]: v for v in stats.get("vehicles", [])}
+    order = json.loads(stations_path.read_text())
+    if not order or any(s["sysid"] not in truth for s in order):
+        return
+    true_xy = np.array([truth[s["sysid"]]["position"][:2] for s in order], dtype=float)
+    registered = np.array([s["position"] for s in order], dtype=float)
+    cover = metrics.cover_summary(world, true_xy)
+    nav = [np.hypot(*v["nav_error_m"]) for v in truth.values() if "nav_error_m" in v]
+    summary["truth"] = {
+        "los3_fraction": cover["los3_fraction"],
+        "localizable": cover["localizable"],
+        "registered_rmse_m": round(float(np.sqrt(((registered - true_xy) ** 2).sum(1).mean())), 3),
+        "wall_collisions": sum(v.get("collisions", 0) for v in truth.values()),
+        "odometry_error_median_m": round(float(np.median(nav)), 3) if nav else None,
+        "odometry_error_max_m": round(float(np.max(nav)), 3) if nav else None,
+    }
+    write_json(summary_path, summary)
+    print(f"gcs demo: on the simulator's truth: {summary['truth']}", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
-    scenario = demo_scenario(args.scenario, out)
+    scenario = demo_scenario(args.scenario, out, getattr(args, "ideal", False))
     world = load_world(scenario)
     count = args.uavs or world.spec.uavs
     port = _free_udp_port()
@@ -176,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
     if summary.exists():
         data = json.loads(summary.read_text())
         _network_truth(summary, data, out / "sim_stats.json")
+        _cover_truth(summary, data, out / "sim_stats.json", run_dir, world)
         tags = data.get("tags") or {}
         for tag, err in tags.items():
             for label, e in (("deployed", err["deployed"]), ("whole run", err)):

@@ -68,6 +68,7 @@ from vehicle_bridge import (
 )
 
 from . import layers, preflight, rundir
+from .aiding import VehicleAiding
 from .deployment import AIRBORNE, FLYING, Phase
 from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
 from .fleet import FleetFile, UwbEntry, VehicleEntry
@@ -139,6 +140,8 @@ class Slot:
     safety_scan_time: float = -math.inf  # the safety filter's last scan
     position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # scenario x, y, z
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    aiding: VehicleAiding | None = None  # its odometry fused with its UWB ranges
+    landing_sigma_m: float | None = None  # σ per axis of its registered position
 
     @property
     def sysid(self) -> int:
@@ -166,6 +169,11 @@ class Slot:
         # Height above the ground it last stood on: an estimator's ground is not its origin.
         self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, t.altitude])
         self.velocity = np.array([ve, vn, -vd])
+        if self.aiding is not None:  # the odometry drifts: the fused position is used
+            vehicle_time = t.position_time * speedup + lead  # for the filter's time walk
+            self.position[:2] = self.aiding.odometry(
+                self.entry.uwb_node, self.position[:2], t.altitude, self.velocity[:2], vehicle_time
+            )
         return True
 
 
@@ -225,7 +233,8 @@ class Supervisor:
         self.say = say
         self.clock = MissionClock(fleet.speedup)
         self.altitude = fleet.takeoff_altitude_m or mission.vehicle.takeoff_altitude_m
-        self.slots = [Slot(entry) for entry in fleet.vehicles]
+        self.aiding = VehicleAiding([v.uwb_node for v in fleet.vehicles])
+        self.slots = [Slot(entry, aiding=self.aiding) for entry in fleet.vehicles]
         self.by_sysid = {s.sysid: s for s in self.slots}
         self.uavs: list[Slot] = []  # engine index -> slot
         self.start_positions = np.zeros((0, 2))
@@ -505,6 +514,7 @@ class Supervisor:
         def on_frame(frame) -> None:
             t = self.clock.now()
             self.network_solver.on_frame(frame)
+            self.aiding.on_frame(frame, self.network_solver.network.anchor)
             for estimate in self.positioning.on_frame(frame):
                 self.run_dir.tag({"t": round(t, 3), **estimate.as_dict()})
 
@@ -740,8 +750,12 @@ class Supervisor:
         slot.update_position(self.clock.speedup)
         if slot.state is not SlotState.FAILED:
             slot.state = SlotState.LANDED
-        position = slot.position[:2].copy()
-        self.log_event("gcs", "landed", slot.sysid, position=position.round(3).tolist())
+        position = slot.position[:2].copy()  # fused: odometry and UWB
+        slot.landing_sigma_m = self.aiding.sigma_m(slot.entry.uwb_node)
+        self.log_event(
+            "gcs", "landed", slot.sysid, position=position.round(3).tolist(),
+            sigma_m=round(slot.landing_sigma_m, 4),
+        )  # fmt: skip
         if register:
             self._pending_landed.append((slot.uav, position, self._engine_time()))
 
@@ -1073,7 +1087,9 @@ class Supervisor:
                 slot = self.uavs[uav]
                 node = slot.entry.uwb_node
                 # The start box's three are surveyed: the network's fixed frame.
-                self.network_solver.add_station(node, position, slot.first_three)
+                self.network_solver.add_station(
+                    node, position, slot.first_three, slot.landing_sigma_m
+                )
                 self.positioning.set_anchor(node, self.network_solver.network.anchor_position(node))
             self.run_dir.write_json("base_stations.json", self._stations_doc(out))
         for uav in out.land:
@@ -1469,6 +1485,11 @@ class Supervisor:
             "uncovered_cells": cover["uncovered_cells"],
             "belief_cover_fraction": round(out.belief_cover, 4) if out else None,
             "relay_edges": cover["relay_edges"],
+            # gcs simulate's truth-side keys: a live GCS cannot know them (gcs demo scores
+            # the registered stations against the simulator afterwards: summary "truth").
+            "nav_drift": None,
+            "registered_station_rmse_m": None,
+            "registered_station_max_error_m": None,
             "simulated_time_s": round(t_end, 2),
             "wall_time_s": round(wall, 3),
             "realtime_factor": round(self.clock.now() / wall, 2) if wall > 0 else None,
@@ -1495,6 +1516,7 @@ class Supervisor:
                 "tracker_restarts": self.positioning.restarts,
             },
             "network": self._network_doc(),
+            "aiding": self.aiding.summary(),
             "uwb": self.uwb.stats if self.uwb is not None else None,
             "links": self.net.stats() if self.net is not None else None,
         }

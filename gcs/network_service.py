@@ -53,8 +53,10 @@ class NetworkService:
         self.failures = 0
         self.closed = False  # frames still arrive while the run shuts down: collected, not solved
 
-    def add_station(self, node: int, position: np.ndarray, fixed: bool) -> None:
-        if self.network.add_station(node, position, fixed):
+    def add_station(
+        self, node: int, position: np.ndarray, fixed: bool, prior_sigma_m: float | None = None
+    ) -> None:
+        if self.network.add_station(node, position, fixed, prior_sigma_m):
             self.poke()
 
     def on_frame(self, frame: NodeFrame) -> None:

@@ -24,8 +24,10 @@ The problem handed to ``solve_network`` (module docstring of ``gcs.positioning.n
 
     pairs     summarise_ranges over every ring sample (trimmed mean d_ij, σ_ij = σ̃/√n_ij)
     fixed     the three start-box stations, at their registered (surveyed) positions
-    priors    x̄_k = station k's reported landing position, P_k = σ_p² I,
-              σ_p = ``LANDING_PRIOR_SIGMA_M`` (until a drift model sets it per station)
+    priors    x̄_k = station k's registered landing position, P_k = σ_k² I, σ_k the
+              per-axis σ registered with it: the UWB-aided position's covariance
+              (``gcs.positioning.aided``; its larger semi-axis), ``LANDING_PRIOR_SIGMA_M``
+              when none is given
     initial   the previous solution (a new station's row NaN: it starts from its prior)
 
 so that, over the free stations x and the accepted pairs A,
@@ -56,7 +58,8 @@ from uwb_driver.frame import NLOS_RSSI_GAP_DB, NodeFrame
 
 RING_SAMPLES = 64  # newest samples kept per pair: ~6 s at 5 Hz from both ends
 SOLVE_PERIOD_S = 5.0  # module s between periodic re-solves while ranges accumulate
-LANDING_PRIOR_SIGMA_M = 0.3  # σ of a landing position's prior (odometry drift, per axis)
+LANDING_PRIOR_SIGMA_M = 0.3  # σ of a landing position's prior when none is registered with it
+MIN_PRIOR_SIGMA_M = 0.05  # a fused landing position is never trusted beyond this (per axis)
 
 
 @dataclass(frozen=True)
@@ -248,6 +251,7 @@ class LiveNetwork:
         self.ranges = StationRanges(ring)
         self.registered: list[np.ndarray] = []  # by station index
         self.fixed: list[bool] = []
+        self.prior_sigmas: list[float] = []  # σ_k per axis, m (inf for fixed ones)
         self.solution: LiveSolution | None = None
         self.solves = 0
         self.time_s = -math.inf  # newest frame's module time
@@ -255,14 +259,19 @@ class LiveNetwork:
         self._requested_samples = 0
         self._registered_since = False  # a station registered since the last request
 
-    def add_station(self, node: int, position: np.ndarray, fixed: bool) -> bool:
-        """A station registered at ``position`` (x, y) m; ``fixed`` for a start-box one.
+    def add_station(
+        self, node: int, position: np.ndarray, fixed: bool, prior_sigma_m: float | None = None
+    ) -> bool:
+        """A station registered at ``position`` (x, y) m; ``fixed`` for a start-box one;
+        ``prior_sigma_m`` the σ per axis of that position (None: the network's default).
         Returns False if the node was registered already (nothing changes)."""
         if int(node) in self.ranges.index:
             return False
         self.ranges.add_station(node)
         self.registered.append(np.asarray(position, dtype=float)[:2].copy())
         self.fixed.append(bool(fixed))
+        sigma = self.prior_sigma_m if prior_sigma_m is None else float(prior_sigma_m)
+        self.prior_sigmas.append(math.inf if fixed else max(sigma, MIN_PRIOR_SIGMA_M))
         self._registered_since = True
         return True
 
@@ -304,7 +313,7 @@ class LiveNetwork:
             nodes=np.array(list(self.ranges.index), dtype=np.int64),
             registered=registered,
             fixed=fixed,
-            prior_sigma_m=np.where(fixed, np.inf, self.prior_sigma_m),
+            prior_sigma_m=np.array(self.prior_sigmas, dtype=float),
             initial=initial,
             pairs=pairs,
             ring_m=ring_m,
@@ -326,6 +335,20 @@ class LiveNetwork:
         if s is not None and k < len(s.nodes) and s.usable[k]:
             return s.positions[k].copy()
         return self.registered[k].copy()
+
+    def anchor(self, node: int) -> tuple[np.ndarray, tuple[float, float, float]] | None:
+        """Station ``node``'s anchor position and its covariance (xx, xy, yy) m², for the
+        vehicles' UWB aiding: solved with its solve's covariance when usable, else registered
+        with its prior σ² I (0 for a fixed one); None for a node that is not a station."""
+        k = self.ranges.index.get(int(node))
+        if k is None:
+            return None
+        s = self.solution
+        if s is not None and k < len(s.nodes) and s.usable[k]:
+            c = s.covariance[k]
+            return s.positions[k], (float(c[0, 0]), float(c[0, 1]), float(c[1, 1]))
+        var = 0.0 if self.fixed[k] else self.prior_sigmas[k] ** 2
+        return self.registered[k], (var, 0.0, var)
 
     def station(self, node: int) -> dict[str, object] | None:
         """Station ``node``'s solved position, 2×2 covariance (xx, xy, yy) m² and σ m, or

@@ -111,3 +111,53 @@ def test_slant_ranges_are_reduced_to_the_floor() -> None:
     for _ in range(20):
         f.update_range(math.hypot(5.0, 1.5), np.zeros(2), dz_m=1.5)
     assert f.position() == pytest.approx([3.0, 4.0], abs=1e-6)
+
+
+def test_live_hub_fuses_console_frames_of_a_drifting_vehicle() -> None:
+    """gcs.aiding.VehicleAiding on real NodeFrame2 bytes from sim_vehicle's console: a
+    vehicle (node 9) flying a drifting line among four stations ends well inside its drift,
+    and within 3σ of the truth; frames of a vehicle on the ground are not fused."""
+    from gcs.aiding import VehicleAiding
+    from sim_vehicle.uwb_console import BASE_HEIGHT_M, ConsoleEngine, NodeState
+    from sim_vehicle.uwb_model import UwbErrorModel
+    from sim_vehicle.world import load_world
+    from uwb_driver import Role
+    from uwb_driver.protocols.nlink import NlinkDecoder
+
+    world = load_world("small")
+    stations = {1: (1.0, 8.0), 2: (4.0, 12.0), 3: (1.0, 12.0), 4: (18.0, 3.0)}
+    rng = np.random.default_rng(7)
+    nav = NavDrift(1, DriftParams(0.03, 0.02, 2.0, 0.0), rng)  # a bad day: 3 %
+    p = np.array([3.0, 10.0])
+    alt = [0.0]
+
+    def nodes(t: float) -> dict[int, NodeState]:
+        out = {k: NodeState(Role.ANCHOR, (x, y, BASE_HEIGHT_M)) for k, (x, y) in stations.items()}
+        out[9] = NodeState(Role.NODE, (p[0], p[1], alt[0] + BASE_HEIGHT_M))
+        return out
+
+    model = UwbErrorModel(max_range_m=40.0)
+    console = ConsoleEngine(world, nodes, model, base_rate_hz=5.0, seed=3)
+    decoder = NlinkDecoder()
+    hub = VehicleAiding([9, 1, 2, 3, 4])
+    anchors = {k: (np.array(v), (0.0, 0.0, 0.0)) for k, v in stations.items()}
+    used = 0
+    dt = 0.1
+    for k in range(300):
+        t = k * dt
+        if k >= 20:  # aloft from 2 s on, flying east then north at 1 m/s
+            alt[0] = 1.5
+            step = np.array([1.0, 0.0]) if k < 160 else np.array([0.0, 0.5])
+            new = p + step * dt
+            nav.step(p[None], new[None], np.ones(1, dtype=bool), dt)
+            p[:] = new
+        hub.odometry(9, p + nav.error[0], alt[0], np.zeros(2), t)
+        for frame in decoder.feed(console.step(t), rx_time=t):
+            n = hub.on_frame(frame, anchors.get)
+            used += n
+            if k < 20:
+                assert n == 0  # on the ground: not aided
+    error = np.linalg.norm(hub.position(9) - p)
+    assert used > 100
+    assert error < 0.25 and error < np.linalg.norm(nav.error[0]) / 2
+    assert error < 3 * hub.sigma_m(9) + 0.05

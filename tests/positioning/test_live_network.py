@@ -188,3 +188,23 @@ def test_solve_runs_off_the_loop_and_one_at_a_time(open_floor: World) -> None:
     assert started[1] >= first_done  # one solve in flight at a time
     assert net.solution is answers[-1][1] and net.solves == len(answers)
     assert net.solution.time_s > answers[0][1].time_s  # the latest data won
+
+
+def test_each_station_carries_its_own_prior_sigma_into_the_solve() -> None:
+    """The σ registered with a station (its UWB-aided landing covariance) is its prior in the
+    solve request, never below MIN_PRIOR_SIGMA_M; without one the network's default; and
+    ``anchor`` gives the vehicles' aiding that position and covariance."""
+    from gcs.positioning.live_network import MIN_PRIOR_SIGMA_M
+
+    net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M)
+    for k in range(3):
+        net.add_station(k + 1, np.array([k, 0.0]), fixed=True)
+    net.add_station(4, np.array([5.0, 5.0]), fixed=False, prior_sigma_m=0.12)
+    net.add_station(5, np.array([6.0, 5.0]), fixed=False, prior_sigma_m=0.001)
+    net.add_station(6, np.array([7.0, 5.0]), fixed=False)
+    sigma = net.request().prior_sigma_m
+    assert sigma[:3].tolist() == [np.inf] * 3
+    assert sigma[3:].tolist() == [0.12, MIN_PRIOR_SIGMA_M, PRIOR_SIGMA_M]
+    xy, cov = net.anchor(4)
+    assert xy.tolist() == [5.0, 5.0] and cov == pytest.approx((0.0144, 0.0, 0.0144))
+    assert net.anchor(1)[1] == (0.0, 0.0, 0.0) and net.anchor(99) is None
