@@ -140,6 +140,7 @@ def _cover_truth(summary_path: Path, summary: dict, stats_path: Path, run_dir: P
         "localizable": cover["localizable"],
         "registered_rmse_m": round(float(np.sqrt(((registered - true_xy) ** 2).sum(1).mean())), 3),
         "wall_collisions": sum(v.get("collisions", 0) for v in truth.values()),
+        "uav_contacts": sum(v.get("uav_contacts", 0) for v in truth.values()) // 2,
         "odometry_error_median_m": round(float(np.median(nav)), 3) if nav else None,
         "odometry_error_max_m": round(float(np.max(nav)), 3) if nav else None,
     }

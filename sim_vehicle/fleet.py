@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sim_vehicle.dynamics import Limits, limit_norm, step_velocity_tracking
+from sim_vehicle.kernels import close_pairs
 from sim_vehicle.nav_drift import DriftParams, NavDrift, rotate_scan
 from sim_vehicle.protocol import FieldLayout, mavlink
 from sim_vehicle.vehicle import Vehicle
@@ -159,6 +160,11 @@ class Fleet:
         self.v_up_limit = np.full(n, v.climb_rate_m_s)
         self.v_down_limit = np.full(n, v.descent_rate_m_s)
         self.in_contact = np.zeros(n, dtype=bool)
+        # True airframe contacts between airborne vehicles (evaluation: with drift the GCS's
+        # own separation figures are on estimates): episodes per vehicle, and the least gap.
+        self.uav_contacts = np.zeros(n, dtype=np.int64)
+        self.min_uav_separation_m = math.inf
+        self._touching: set[tuple[int, int]] = set()
         self.distance = np.zeros(n)
         # The drift's own generator: turning it on or off leaves every other draw unchanged.
         spec_drift = None if ideal else self.spec.vehicle.nav_drift
@@ -420,12 +426,26 @@ class Fleet:
         self.time = (self.ticks + 1) * dt
         self.ticks += 1
         if self.ticks % self._control_every == 0:
+            self._uav_contacts()
             now = self.time
             for vehicle in self.vehicles:
                 vehicle.update(now)
         self._emit_telemetry()
         if self.companions is not None:
             self.companions.step(self.time)
+
+    def _uav_contacts(self) -> None:
+        """Count each new true contact of two airborne airframes (at the control rate)."""
+        aloft = np.flatnonzero(self.pos[:, 2] > GROUND_EPS)
+        if aloft.size < 2:
+            self._touching.clear()
+            return
+        least, pairs = close_pairs(self.pos, aloft, 2 * self.spec.vehicle.body_radius_m)
+        self.min_uav_separation_m = min(self.min_uav_separation_m, float(least))
+        now = {(int(a), int(b)) for a, b in pairs.tolist()}
+        for a, b in now - self._touching:
+            self.uav_contacts[[a, b]] += 1
+        self._touching = now
 
     def _walls(self, old: np.ndarray, new: np.ndarray, new_v: np.ndarray) -> None:
         """Refuse steps into walls; report each new contact."""

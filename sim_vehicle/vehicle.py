@@ -628,6 +628,7 @@ class Vehicle:
             # The on-board estimate's error (estimate − truth), m: for evaluation only.
             "nav_error_m": [round(float(c), 3) for c in f.nav.error[self.index]],
             "heading_error_deg": round(math.degrees(float(f.nav.heading[self.index])), 3),
+            "uav_contacts": int(f.uav_contacts[self.index]),  # true airframe contacts
             "collisions": self.collisions,
             "rx": self.rx,
             "tx": self.encoder.sent,

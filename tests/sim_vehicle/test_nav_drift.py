@@ -155,3 +155,19 @@ def test_scenario_nav_drift_block_is_validated(tmp_path: Path) -> None:
         load_world(_scenario_with(tmp_path, {"heading_deg_per_sqrt_min": 90}))
     with pytest.raises(ScenarioError, match=r"nav_drift\.scale'.*Extra inputs"):
         load_world(_scenario_with(tmp_path, {"scale": 0.01}))
+
+
+def test_true_airframe_contacts_are_counted_once_per_episode() -> None:
+    """With drift the GCS's separation figures are on estimates: the simulator counts true
+    contacts of airborne airframes itself (sim_stats uav_contacts)."""
+    b = Bench(count=2)
+    for sysid in (1, 2):
+        b.command(sysid, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        b.command(sysid, M.MAV_CMD_NAV_TAKEOFF)
+    b.run(4)
+    assert b.fleet.uav_contacts.tolist() == [0, 0]
+    b.fleet.pos[1, :2] = b.fleet.pos[0, :2] + (0.3, 0.0)  # closer than two radii (0.5 m)
+    b.run(1)
+    assert b.fleet.uav_contacts.tolist() == [1, 1]
+    assert b.fleet.min_uav_separation_m < 0.5
+    assert [v["uav_contacts"] for v in b.fleet.summary()] == [1, 1]
