@@ -14,6 +14,12 @@ registration use. Fused while the vehicle is aloft (reported altitude above ``AI
   intersection's weights would) keeps them from growing overconfident. These keep close
   neighbours' relative positions right, which is what their separation needs.
 
+Timing: a range and an odometry report are not simultaneous, and on a busy loop a frame may
+be handled well after it arrived. Each range is fused against the vehicle's odometry carried
+to the frame's receive time (``NodeFrame.rx_time``, stamped by the reader as the bytes come
+in) from its last report: o(t_rx) = o_k + v_k (t_rx − t_k)·speedup (at most
+``MAX_CARRY_S``), so loop lag does not become position error.
+
 A landed vehicle's filter is frozen (no aiding on the ground): its registered position is the
 fused one at touchdown, its σ (``sigma_m``) that station's prior in the network solve.
 """
@@ -31,6 +37,11 @@ from uwb_driver.frame import NodeFrame
 AIRBORNE_M = 0.2  # reported altitude above which a vehicle is aided
 PEER_RANGE_M = 4.0  # peers fused within this (the separation the law keeps is ~0.6 m)
 PEER_COV_FACTOR = 3.0
+MAX_CARRY_S = 0.5  # wall s an odometry report is carried forward to a frame's time
+# The fused covariance is optimistic where peers correlated it (headless paper runs: NEES
+# median 1.35 but mean ~10): a landing position's prior σ in the network solve is this many
+# times its fused σ, so a confident but wrong landing report does not hold a station off.
+PRIOR_INFLATION = 2.0
 
 Anchor = Callable[[int], tuple[np.ndarray, tuple[float, float, float]] | None]
 
@@ -38,9 +49,14 @@ Anchor = Callable[[int], tuple[np.ndarray, tuple[float, float, float]] | None]
 class VehicleAiding:
     """Fused positions of the fleet's vehicles, by UWB node id."""
 
-    def __init__(self, nodes: list[int], params: AidingParams | None = None) -> None:
+    def __init__(
+        self, nodes: list[int], params: AidingParams | None = None, speedup: float = 1.0
+    ) -> None:
         self.filters = {int(n): AidedPosition(params) for n in nodes}
         self.altitude = dict.fromkeys(self.filters, 0.0)
+        self.speedup = speedup
+        # Each node's last odometry report: (x, y), velocity (x, y), wall receive time.
+        self.reports: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.frames = 0
         self.ranges = 0
 
@@ -51,14 +67,32 @@ class VehicleAiding:
         altitude_m: float,
         velocity_xy: np.ndarray,
         time_s: float,
+        received_s: float = math.nan,
+        at_xy: np.ndarray | None = None,
     ) -> np.ndarray:
-        """A vehicle's odometry report (scenario frame): its fused position."""
+        """A vehicle's odometry report ``xy`` (scenario frame) received at wall time
+        ``received_s``: its fused position at ``at_xy`` (the report carried forward by the
+        caller), or at the report."""
         f = self.filters.get(int(node))
         if f is None:
-            return np.asarray(xy, dtype=float)[:2]
+            return np.asarray(xy if at_xy is None else at_xy, dtype=float)[:2]
         self.altitude[int(node)] = float(altitude_m)
         f.predict(xy, time_s, velocity_xy)
-        return f.position()
+        self.reports[int(node)] = (
+            np.asarray(xy, dtype=float)[:2].copy(),
+            np.asarray(velocity_xy, dtype=float)[:2].copy(),
+            float(received_s),
+        )
+        return f.position(at_xy)
+
+    def _odometry_at(self, node: int, rx_time: float) -> np.ndarray | None:
+        """The node's odometry carried to wall time ``rx_time`` (None: its latest report)."""
+        report = self.reports.get(node)
+        if report is None or not (math.isfinite(rx_time) and math.isfinite(report[2])):
+            return None
+        xy, v, t = report
+        carry = min(max(rx_time - t, -MAX_CARRY_S), MAX_CARRY_S) * self.speedup
+        return xy + v * carry
 
     def aloft(self, node: int) -> bool:
         return self.altitude.get(int(node), 0.0) > AIRBORNE_M
@@ -72,7 +106,9 @@ class VehicleAiding:
         self.frames += 1
         used = 0
         height = self.altitude[node]
-        here = f.position()
+        rx = frame.rx_time
+        at = self._odometry_at(node, rx)
+        here = f.position(at)
         for r in frame.nodes:
             if not math.isfinite(r.dis_m):
                 continue
@@ -85,12 +121,12 @@ class VehicleAiding:
                 peer = self.filters.get(other)
                 if peer is None or peer.odometry is None or not self.aloft(other):
                     continue
-                xy = peer.position()
+                xy = peer.position(self._odometry_at(other, rx))
                 if math.hypot(xy[0] - here[0], xy[1] - here[1]) > PEER_RANGE_M:
                     continue
                 cov = tuple(c * PEER_COV_FACTOR for c in peer.P)
                 dz = height - self.altitude[other]
-            used += f.update_range(r.dis_m, xy, cov, dz, r.nlos_hint) == "used"
+            used += f.update_range(r.dis_m, xy, cov, dz, r.nlos_hint, at) == "used"
         self.ranges += used
         return used
 
@@ -100,6 +136,10 @@ class VehicleAiding:
     def sigma_m(self, node: int) -> float:
         """The larger per-axis σ of the node's fused position, m."""
         return self.filters[int(node)].sigma_m
+
+    def prior_sigma_m(self, node: int) -> float:
+        """The σ per axis its landing position carries into the network solve, m."""
+        return PRIOR_INFLATION * self.sigma_m(node)
 
     def summary(self) -> dict[str, object]:
         counts: dict[str, int] = {}

@@ -170,10 +170,10 @@ class Slot:
         self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, t.altitude])
         self.velocity = np.array([ve, vn, -vd])
         if self.aiding is not None:  # the odometry drifts: the fused position is used
-            vehicle_time = t.position_time * speedup + lead  # for the filter's time walk
             self.position[:2] = self.aiding.odometry(
-                self.entry.uwb_node, self.position[:2], t.altitude, self.velocity[:2], vehicle_time
-            )
+                self.entry.uwb_node, (x0 + e, y0 + n), t.altitude, self.velocity[:2],
+                t.position_time * speedup, t.position_time, at_xy=self.position[:2],
+            )  # fmt: skip
         return True
 
 
@@ -233,7 +233,7 @@ class Supervisor:
         self.say = say
         self.clock = MissionClock(fleet.speedup)
         self.altitude = fleet.takeoff_altitude_m or mission.vehicle.takeoff_altitude_m
-        self.aiding = VehicleAiding([v.uwb_node for v in fleet.vehicles])
+        self.aiding = VehicleAiding([v.uwb_node for v in fleet.vehicles], speedup=fleet.speedup)
         self.slots = [Slot(entry, aiding=self.aiding) for entry in fleet.vehicles]
         self.by_sysid = {s.sysid: s for s in self.slots}
         self.uavs: list[Slot] = []  # engine index -> slot
@@ -751,7 +751,7 @@ class Supervisor:
         if slot.state is not SlotState.FAILED:
             slot.state = SlotState.LANDED
         position = slot.position[:2].copy()  # fused: odometry and UWB
-        slot.landing_sigma_m = self.aiding.sigma_m(slot.entry.uwb_node)
+        slot.landing_sigma_m = self.aiding.prior_sigma_m(slot.entry.uwb_node)
         self.log_event(
             "gcs", "landed", slot.sysid, position=position.round(3).tolist(),
             sigma_m=round(slot.landing_sigma_m, 4),

@@ -115,17 +115,23 @@ class AidedPosition:
         anchor_cov: tuple[float, float, float] = (0.0, 0.0, 0.0),
         dz_m: float = 0.0,
         nlos_hint: bool = False,
+        odometry_xy: np.ndarray | None = None,
     ) -> str:
-        """Fuse one range to a station; returns what became of it (used, nlos, gated, ...)."""
+        """Fuse one range to a station; returns what became of it (used, nlos, gated, ...).
+
+        ``odometry_xy``: the odometry at the range's own time, when the caller knows it better
+        than the latest report (the live hub carries the report to the frame's receive time);
+        the offset b is the same at both (it changes only through updates)."""
         if self.odometry is None:
             return DEGENERATE
+        o = self.odometry if odometry_xy is None else (float(odometry_xy[0]), float(odometry_xy[1]))
         if nlos_hint:
             self.counts[NLOS] += 1
             return NLOS
         par = self.params
         rho2 = range_m * range_m - dz_m * dz_m
-        px = self.odometry[0] + self.b[0] - float(anchor_xy[0])
-        py = self.odometry[1] + self.b[1] - float(anchor_xy[1])
+        px = o[0] + self.b[0] - float(anchor_xy[0])
+        py = o[1] + self.b[1] - float(anchor_xy[1])
         dist = math.hypot(px, py)
         if rho2 <= 0.25 or dist < 0.5:  # overhead: the horizontal range says nothing
             self.counts[DEGENERATE] += 1
