@@ -35,7 +35,7 @@ from gcs.positioning.aided import MODULE_HEIGHT_M, AidedPosition, AidingParams
 from uwb_driver.frame import NodeFrame
 
 AIRBORNE_M = 0.2  # reported altitude above which a vehicle is aided
-PEER_RANGE_M = 4.0  # peers fused within this (the separation the law keeps is ~0.6 m)
+PEER_RANGE_M = 6.0  # peers fused within this (the separation the law keeps is ~0.6 m)
 PEER_COV_FACTOR = 3.0
 MAX_CARRY_S = 0.5  # wall s an odometry report is carried forward to a frame's time
 # The fused covariance is optimistic where peers correlated it (headless paper runs: NEES
