@@ -160,6 +160,11 @@ class FleetFile(_Strict):
         "(the safety filter holds commands that much longer; gcs sitl: PX4 1.0, ArduPilot 0.5)",
     )
     ekf_origin: EkfOrigin | None = None
+    uwb_aiding: bool = Field(
+        False,
+        description="The vehicles' own navigation drifts (optical flow, VIO): the GCS fuses "
+        "each one's odometry with its UWB ranges (gcs/aiding.py, docs/navigation.md)",
+    )
 
     @model_validator(mode="after")
     def _unique(self) -> FleetFile:

@@ -233,7 +233,11 @@ class Supervisor:
         self.say = say
         self.clock = MissionClock(fleet.speedup)
         self.altitude = fleet.takeoff_altitude_m or mission.vehicle.takeoff_altitude_m
-        self.aiding = VehicleAiding([v.uwb_node for v in fleet.vehicles], speedup=fleet.speedup)
+        self.aiding = (
+            VehicleAiding([v.uwb_node for v in fleet.vehicles], speedup=fleet.speedup)
+            if fleet.uwb_aiding
+            else None
+        )
         self.slots = [Slot(entry, aiding=self.aiding) for entry in fleet.vehicles]
         self.by_sysid = {s.sysid: s for s in self.slots}
         self.uavs: list[Slot] = []  # engine index -> slot
@@ -514,7 +518,8 @@ class Supervisor:
         def on_frame(frame) -> None:
             t = self.clock.now()
             self.network_solver.on_frame(frame)
-            self.aiding.on_frame(frame, self.network_solver.network.anchor)
+            if self.aiding is not None:
+                self.aiding.on_frame(frame, self.network_solver.network.anchor)
             for estimate in self.positioning.on_frame(frame):
                 self.run_dir.tag({"t": round(t, 3), **estimate.as_dict()})
 
@@ -751,10 +756,11 @@ class Supervisor:
         if slot.state is not SlotState.FAILED:
             slot.state = SlotState.LANDED
         position = slot.position[:2].copy()  # fused: odometry and UWB
-        slot.landing_sigma_m = self.aiding.prior_sigma_m(slot.entry.uwb_node)
+        if self.aiding is not None:
+            slot.landing_sigma_m = self.aiding.prior_sigma_m(slot.entry.uwb_node)
         self.log_event(
             "gcs", "landed", slot.sysid, position=position.round(3).tolist(),
-            sigma_m=round(slot.landing_sigma_m, 4),
+            sigma_m=None if slot.landing_sigma_m is None else round(slot.landing_sigma_m, 4),
         )  # fmt: skip
         if register:
             self._pending_landed.append((slot.uav, position, self._engine_time()))
@@ -1527,7 +1533,7 @@ class Supervisor:
                 "tracker_restarts": self.positioning.restarts,
             },
             "network": self._network_doc(),
-            "aiding": self.aiding.summary(),
+            "aiding": self.aiding.summary() if self.aiding is not None else None,
             "uwb": self.uwb.stats if self.uwb is not None else None,
             "links": self.net.stats() if self.net is not None else None,
         }

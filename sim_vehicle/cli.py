@@ -145,6 +145,9 @@ def fleet_document(
         ],
         "takeoff_altitude_m": world.spec.vehicle.takeoff_altitude_m,
     }
+    drifting = (world.spec.vehicle.nav_drift is not None and not args.ideal) or args.drift > 0
+    if drifting:  # its navigation drifts: the GCS fuses odometry with UWB ranges
+        doc["uwb_aiding"] = True
     if args.signing_key:
         doc["signing"] = {"key_file": str(args.signing_key.resolve())}
     return doc

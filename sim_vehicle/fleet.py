@@ -15,7 +15,7 @@ A vehicle on the floor that is not commanded to climb does not slide. A step tha
 the airframe (radius r) within r of a wall, or carry it across one, is refused: the vehicle
 stays, its horizontal velocity drops to zero, and the contact is reported once per episode.
 
-Navigation (``sim_vehicle.nav_drift``, on by default from the scenario's ``vehicle.nav_drift``):
+Navigation (``sim_vehicle.nav_drift``, when the scenario sets ``vehicle.nav_drift``):
 each vehicle reports, and is controlled on, its drifting on-board estimate p̂ = p + e (and
 yaw ψ + ψ̃). Horizontal targets are held in that estimate frame, so the position loop is
 

@@ -130,8 +130,10 @@ class VehicleSpec(_Strict):
     climb_rate_m_s: float = Field(1.0, gt=0, description="Takeoff climb rate, m/s.")
     descent_rate_m_s: float = Field(0.7, gt=0, description="Landing descent rate, m/s.")
     nav_drift: NavDriftSpec | None = Field(
-        default_factory=NavDriftSpec,
-        description="On-board navigation drift; 'none' for ideal navigation.",
+        None,
+        description="On-board navigation drift (a mapping, {} for the defaults); none: ideal "
+        "navigation. Off unless the scenario sets it: with it the GCS does not yet deploy "
+        "safely on every seed (docs/navigation.md).",
     )
 
     @field_validator("nav_drift", mode="before")

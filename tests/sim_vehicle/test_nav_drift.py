@@ -91,8 +91,8 @@ def _takeoff_and_steer(b: Bench, vn: float, ve: float, seconds: float) -> None:
         b.run(0.1)
 
 
-def test_velocity_setpoints_are_flown_in_the_drifted_frame() -> None:
-    b = Bench(count=1)
+def test_velocity_setpoints_are_flown_in_the_drifted_frame(tmp_path: Path) -> None:
+    b = Bench(count=1, scenario=str(_scenario_with(tmp_path, {})))
     b.fleet.nav.heading[0] = -0.1  # it believes its nose 5.7° left of truth: flies east of north
     b.fleet.nav.scale[0] = 0.02
     _takeoff_and_steer(b, 1.0, 0.0, 4.0)  # "north" at 1 m/s, in its own frame
@@ -107,8 +107,8 @@ def test_velocity_setpoints_are_flown_in_the_drifted_frame() -> None:
     assert b.fleet.yaw[0] == pytest.approx(0.1, abs=0.02)
 
 
-def test_a_landed_vehicle_stops_drifting_and_reports_its_estimate() -> None:
-    b = Bench(count=1)
+def test_a_landed_vehicle_stops_drifting_and_reports_its_estimate(tmp_path: Path) -> None:
+    b = Bench(count=1, scenario=str(_scenario_with(tmp_path, {})))
     _takeoff_and_steer(b, 0.8, 0.6, 12.0)
     nav = b.fleet.nav
     assert nav.distance[0] > 8.0 and np.linalg.norm(nav.error[0]) > 0
@@ -125,11 +125,12 @@ def test_a_landed_vehicle_stops_drifting_and_reports_its_estimate() -> None:
     assert b.fleet.summary()[0]["nav_error_m"] == pytest.approx(error.tolist(), abs=1e-3)
 
 
-def test_ideal_turns_the_drift_off() -> None:
-    world = load_world("small")
-    assert world.spec.vehicle.nav_drift is not None  # on by default
-    fleet = Fleet(world, FLAVORS["px4"], 2, ideal=True)
-    assert not fleet.nav.active
+def test_drift_is_off_by_default_and_ideal_turns_it_off(tmp_path: Path) -> None:
+    assert load_world("small").spec.vehicle.nav_drift is None  # docs/navigation.md: not yet
+    assert not Fleet(load_world("small"), FLAVORS["px4"], 2).nav.active
+    world = load_world(_scenario_with(tmp_path, {}))
+    assert Fleet(world, FLAVORS["px4"], 2).nav.active
+    assert not Fleet(world, FLAVORS["px4"], 2, ideal=True).nav.active
 
 
 def _scenario_with(tmp_path: Path, nav_drift: object) -> Path:
