@@ -62,6 +62,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floor-trials", type=int, default=10, help="trials per map cell")
     parser.add_argument("--chain-trials", type=int, default=200, help="self-localisation trials")
     parser.add_argument(
+        "--network-trials",
+        type=int,
+        default=10,
+        help="network solves per σ for the cooperative figures (each ~1 s on paper)",
+    )
+    parser.add_argument(
+        "--network-samples",
+        type=int,
+        default=20,
+        help="inter-station ranges per station pair accumulated before the network solve",
+    )
+    parser.add_argument(
         "--ideal",
         action="store_true",
         help="ideal UWB model (the paper's premise: concrete everywhere, the NLOS hint always "
@@ -92,8 +104,17 @@ def run(args: argparse.Namespace) -> int:
         problems.append(f"--trials must be at least 2, got {args.trials}")
     if any(not (s > 0 and math.isfinite(s)) for s in args.sigmas):
         problems.append(f"--sigmas must be positive, got {args.sigmas}")
-    if args.floor_trials < 1 or args.chain_trials < 1 or not args.floor_resolution > 0:
-        problems.append("--floor-trials, --chain-trials and --floor-resolution must be positive")
+    if (
+        args.floor_trials < 1
+        or args.chain_trials < 1
+        or args.network_trials < 1
+        or args.network_samples < 1
+        or not args.floor_resolution > 0
+    ):
+        problems.append(
+            "--floor-trials, --chain-trials, --network-trials, --network-samples and "
+            "--floor-resolution must be positive"
+        )
     if problems:
         print("gcs positioning: " + "; ".join(problems), file=sys.stderr)
         return 2
@@ -132,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
         floor_trials=args.floor_trials,
         chain_trials=args.chain_trials,
         ideal=args.ideal or None,
+        network_trials=args.network_trials,
+        network_samples=args.network_samples,
     )
     report = _jsonable(result.report)
     report["deployment_source"] = str(args.anchors) if args.anchors else "gcs simulate"
@@ -168,6 +191,26 @@ def run(args: argparse.Namespace) -> int:
             f"{_fmt(row['deployed_selflocalised_rmse_m'])} |"
             f"             {_fmt(row['deployed_hint_los_as_nlos'])}  "
             f"{_fmt(row['deployed_hint_nlos_as_los'])}"
+        )
+    coop = report["cooperative"]
+    print(
+        f"  cooperative: stations located by the network solve ({coop['samples_per_pair']} "
+        f"ranges per pair, drift priors median σ {coop['drift_prior_sigma_median_m']:.2f} m, "
+        f"{coop['network_trials']} solves per σ) vs the landing chain; the tag from the solved "
+        "stations vs the cooperative CRLB (anchors uncertain)"
+    )
+    print(
+        "  RMSE (m)  stations: network  CRLB  ratio  chain | tag: true anchors  ratio  "
+        "solved anchors  coop CRLB  ratio | station hint wrong"
+    )
+    for row in report["rows"]:
+        print(
+            f"  σ {row['sigma_m']:4.2f}             {_fmt(row['station_network_rmse_m'])} "
+            f"{_fmt(row['station_network_crlb_m'])} {_fmt(row['station_network_crlb_ratio'])} "
+            f"{_fmt(row['station_chain_rmse_m'])} |            {_fmt(row['deployed_rmse_m'])}  "
+            f"{_fmt(row['deployed_crlb_ratio'])}           {_fmt(row['deployed_coop_rmse_m'])}"
+            f"      {_fmt(row['deployed_coop_crlb_m'])}  {_fmt(row['deployed_coop_crlb_ratio'])} |"
+            f"    {_fmt(100 * row['station_hint_misclassified'])} %"
         )
     last = report["rows"][-1]
     print(

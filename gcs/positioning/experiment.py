@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +57,14 @@ from gcs.positioning.fix import (
     locate_batch,
     nearest_good_triple,
     select_anchors,
+)
+from gcs.positioning.network import network_crlb, solve_network, tag_crlb
+from gcs.positioning.network_sim import (
+    SURVEYED,
+    drift_sigma,
+    drifted_priors,
+    station_links,
+    station_ranges,
 )
 from sim_vehicle.uwb_model import LinkGeometry, RangeMeasurements, UwbErrorModel, link_geometry
 
@@ -169,6 +178,108 @@ def hint_errors(meas: RangeMeasurements) -> dict[str, float | None]:
     }
 
 
+def _rms(values: np.ndarray) -> float:
+    v = np.asarray(values, dtype=float)
+    return float(np.sqrt(np.mean(v**2))) if v.size else float("nan")
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b and math.isfinite(a) and math.isfinite(b) else None
+
+
+def cooperative(
+    world,
+    deployed: np.ndarray,
+    tag: np.ndarray,
+    model: UwbErrorModel,
+    dep_links: LinkGeometry,
+    rng: np.random.Generator,
+    *,
+    network_trials: int,
+    tag_trials: int,
+    samples: int,
+    drift_fraction: float,
+) -> tuple[dict[str, object], np.ndarray, np.ndarray]:
+    """The cooperative figures at ``model``'s σ (module docstring, "Cooperative").
+
+    ``network_trials`` times: every station pair in range ranges ``samples`` times through
+    ``model`` (``network_sim.station_ranges``: static links, the model's own hints, calibrated
+    as the tag's ranges are), the reported landing positions are drawn with the drift σ
+    (``drift_sigma``, ``drift_fraction`` of the distance from the start box), and
+    ``solve_network`` locates the stations (the first ``SURVEYED`` fixed). Then ``tag_trials``
+    tag range sets are drawn and the tag fixed (all hinted-LOS anchors, as the headline) from
+    the solved positions, trial t on network solution t mod ``network_trials``.
+
+    Bounds: the network's J_net⁻¹ (LOS pairs, σ_ij = σ(d_ij)/√samples, drift priors) and the
+    tag's cooperative bound, the tag block of the inverse Fisher matrix of the joint problem
+    (network + tag, the anchors the fix used), J_tag = Uᵀ(R + Q)⁻¹U (``network.tag_crlb``).
+    Returns the figures and the (network_trials, K, 2) solved positions and tag errors (T,).
+    """
+    truth = np.asarray(deployed, dtype=float)
+    k_total = len(truth)
+    fixed = np.arange(k_total) < SURVEYED
+    sigma = model.los_sigma_m
+    cal = model.mean_los_bias_m
+    links = station_links(world, truth, model.max_range_m)
+    sig_prior = drift_sigma(world, truth, drift_fraction)
+    sig_prior[fixed] = np.inf
+    positions = np.full((network_trials, k_total, 2), np.nan)
+    nees, rejected, wrong, los_nlos, nlos_los, converged = [], [], [], [], [], []
+    for t in range(network_trials):
+        rr = station_ranges(links, model, rng, samples)
+        rr = dataclasses.replace(rr, ranges_m=rr.ranges_m - cal)
+        prior = drifted_priors(truth, np.where(fixed, 0.0, sig_prior), rng)
+        sol = solve_network(rr.summary(sigma), prior, fixed, sig_prior)
+        positions[t] = sol.positions
+        e = (sol.positions - truth)[~fixed]
+        nees.append(np.einsum("ka,kab,kb->k", e, np.linalg.inv(sol.covariance[~fixed]), e).mean())
+        rejected.append(sol.rejected.mean())
+        converged.append(sol.converged)
+        wrong.append(rr.misclassified_fraction)
+        h = rr.hint_errors()
+        los_nlos.append(np.nan if h["hint_los_as_nlos"] is None else h["hint_los_as_nlos"])
+        nlos_los.append(np.nan if h["hint_nlos_as_los"] is None else h["hint_nlos_as_los"])
+    station_err = np.linalg.norm(positions - truth, axis=-1)[:, ~fixed]
+    los = ~links.nlos
+    pair_sigma = model.range_sigma_m(links.links.distance_m[los]) / math.sqrt(samples)
+    net = network_crlb(truth, links.i[los], links.j[los], pair_sigma, fixed, sig_prior)
+
+    meas = calibrated(model.sample(dep_links, rng, (tag_trials,)), cal)
+    used, count = select_anchors(meas.dis_m, meas.nlos_hint, Selection.ALL_LOS)
+    solver = positions[np.arange(tag_trials) % network_trials]
+    fix = score(truth, tag, meas, used, count, sigma, solver_anchors=solver)
+    tag_sigma = model.range_sigma_m(dep_links.distance_m)
+    coop = tag_crlb(
+        np.broadcast_to(tag, (tag_trials, 2)), truth, tag_sigma, net.joint_covariance, fix.used
+    )
+    coop_sigma = np.sqrt(np.trace(coop, axis1=1, axis2=2))
+    finite = np.isfinite(coop_sigma)
+    known = tag_crlb(np.broadcast_to(tag, (tag_trials, 2)), truth, tag_sigma, None, fix.used)
+    known_sigma = np.sqrt(np.trace(known, axis1=1, axis2=2))
+    station_rmse = _rms(station_err)
+    station_bound = net.rmse_m(~fixed)
+    coop_bound = _rms(coop_sigma[finite])
+    row = {
+        "station_network_rmse_m": station_rmse,
+        "station_network_crlb_m": station_bound,
+        "station_network_crlb_ratio": _ratio(station_rmse, station_bound),
+        "station_network_max_error_m": float(station_err.max()),
+        "station_network_nees": float(np.mean(nees)),
+        "station_network_rejected_fraction": float(np.mean(rejected)),
+        "station_network_converged_fraction": float(np.mean(converged)),
+        "station_hint_misclassified": float(np.mean(wrong)),
+        "station_hint_los_as_nlos": float(np.nanmean(los_nlos)),
+        "station_hint_nlos_as_los": float(np.nanmean(nlos_los)),
+        "deployed_coop_rmse_m": fix.rmse,
+        "deployed_coop_no_fix_fraction": fix.no_fix_fraction,
+        "deployed_coop_crlb_m": coop_bound,
+        "deployed_coop_crlb_singular_fraction": float(np.mean(~finite)),
+        "deployed_coop_known_anchor_crlb_m": _rms(known_sigma[finite]),
+        "deployed_coop_crlb_ratio": _ratio(fix.rmse, coop_bound),
+    }
+    return row, positions, fix.errors
+
+
 def premise_range_m(world) -> float:
     """A range limit that lets every point of the floor range every other: its diagonal, m."""
     x0, y0, x1, y1 = world.bounds
@@ -214,6 +325,7 @@ class Comparison:
     floor_crlb: np.ndarray | None = None
     floor_extent: tuple[float, float, float, float] | None = None
     chains: dict[float, ChainResult] = field(default_factory=dict)
+    coop_errors: dict[float, np.ndarray] = field(default_factory=dict)
 
 
 def expected_nearest3(world, anchors: np.ndarray, tag: np.ndarray, model: UwbErrorModel):
@@ -298,6 +410,9 @@ def compare(
     floor_trials: int = 10,
     chain_trials: int = 200,
     ideal: bool | None = None,
+    network_trials: int = 10,
+    network_samples: int = 20,
+    drift_fraction: float = 0.01,
 ) -> Comparison:
     """Run the whole comparison; see the module docstring. ``ideal`` (when ``model`` is not
     given) overrides the scenario's ``uwb.ideal`` switch."""
@@ -316,7 +431,8 @@ def compare(
     # One stream per σ and one for the floor map, then one per σ for the real receiver's
     # draws: spawned children are fixed by their index, so the first ones (and with the ideal
     # model every figure the comparison had before the real receiver) do not move.
-    streams = np.random.SeedSequence(seed).spawn(2 * len(sigmas) + 1)
+    # The cooperative part draws from a third set of streams, one per σ, after those.
+    streams = np.random.SeedSequence(seed).spawn(3 * len(sigmas) + 1)
     out = Comparison(
         report={},
         world=world,
@@ -326,9 +442,11 @@ def compare(
         nearest3=expected_nearest3(world, deployed, tag, model),
     )
     rows = []
-    real_streams = streams[len(sigmas) + 1 :]
-    for sigma, stream, real_stream in zip(
-        sigmas, streams[: len(sigmas)], real_streams, strict=True
+    coop_s = 0.0
+    real_streams = streams[len(sigmas) + 1 : 2 * len(sigmas) + 1]
+    coop_streams = streams[2 * len(sigmas) + 1 :]
+    for sigma, stream, real_stream, coop_stream in zip(
+        sigmas, streams[: len(sigmas)], real_streams, coop_streams, strict=True
     ):
         rng = np.random.default_rng(stream)
         mb = dataclasses.replace(baseline_model, los_sigma_m=sigma)
@@ -389,6 +507,27 @@ def compare(
         row.update({f"deployed_{k}": v for k, v in hint_errors(meas_d).items()})
         row["chain_max_depth"] = int(chain.depth.max())
         row["chain_lost_fraction"] = chain.lost_fraction
+        chain_err = chain.errors[:, SURVEYED:]
+        row["station_chain_rmse_m"] = _rms(chain_err[np.isfinite(chain_err)])
+        tic = time.perf_counter()
+        coop_row, _, coop_errors = cooperative(
+            world,
+            deployed,
+            tag,
+            md,
+            dep_links,
+            np.random.default_rng(coop_stream),
+            network_trials=network_trials,
+            tag_trials=trials,
+            samples=network_samples,
+            drift_fraction=drift_fraction,
+        )
+        coop_s += time.perf_counter() - tic
+        row.update(coop_row)
+        row["deployed_selflocalised_coop_crlb_ratio"] = _ratio(
+            selfloc.rmse, coop_row["deployed_coop_crlb_m"]
+        )
+        out.coop_errors[sigma] = coop_errors
         rows.append(row)
 
     floor_sigma = max(sigmas)
@@ -441,5 +580,27 @@ def compare(
             **floor_hints,
         },
         "chain_growth": {f"{s:g}": out.chains[s].growth() for s in sigmas},
+        "cooperative": {
+            "network_trials": network_trials,
+            "tag_trials": trials,
+            "samples_per_pair": network_samples,
+            "drift_fraction": drift_fraction,
+            "drift_prior_sigma_median_m": float(
+                np.median(drift_sigma(world, deployed, drift_fraction)[SURVEYED:])
+            ),
+            "drift_prior_sigma_max_m": float(
+                np.max(drift_sigma(world, deployed, drift_fraction)[SURVEYED:])
+            ),
+            "surveyed_stations": SURVEYED,
+            "time_s": coop_s,
+            "note": (
+                "station_network_*: the network solve of the deployed stations from their own "
+                "inter-station ranges (samples_per_pair per pair through the scenario's UWB "
+                "model, its own hints) with drifted landing priors, network_trials solves per "
+                "sigma; deployed_coop_*: the tag fixed from those solved positions (tag_trials "
+                "draws spread over the solves), against the cooperative CRLB (joint Fisher "
+                "matrix of network and tag)"
+            ),
+        },
     }
     return out

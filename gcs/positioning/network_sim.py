@@ -7,9 +7,12 @@ What ``network`` is tested and measured on (not used by the live GCS):
 * ``station_ranges``: ``samples`` ranges per station pair in range through ``UwbErrorModel``,
   as a *static* link: one realisation of the link's excess (material delay, detection or
   detour bias: ``model.sample`` with σ = 0) per pair, then independent N(0, σ²) noise per
-  sample. The receiver hint of the model is exact, so misclassification is injected: each
-  pair's hint is flipped, for all its samples, with probability ``misclassified`` (both ways:
-  NLOS links read LOS, LOS links read NLOS), as a static link's first-path gap is stable.
+  sample (σ_d = ``model.range_sigma_m(d)``, growing with range in the realistic model). The
+  hint is the model's own for that static realisation (rx − fp > 6 dB, for all the pair's
+  samples, as a static link's first-path gap is stable): with the realistic model it is
+  already wrong on a share of pairs, both ways (``misclassified_fraction``, ``hint_errors``
+  report it); the ideal model's hint is exact. ``misclassified`` additionally flips each
+  pair's hint with that probability (injection at a known rate, for the tests and bench).
 * ``drifted_priors``: reported landing positions, truth + N(0, σ_k² I) with σ_k a fraction
   of the straight distance from the start box (optical-flow/VIO drift, ~1 % of distance).
 * ``station_rmse_comparison``: issue 11's acceptance figure, the station position RMSE of the
@@ -88,14 +91,32 @@ class StationRanges:
     nlos_hint: np.ndarray
     pair_nlos: np.ndarray
     pair_flipped: np.ndarray
+    pair_hint: np.ndarray
+    pair_valid: np.ndarray
 
     def summary(self, sigma_m: float) -> PairRanges:
         return summarise_ranges(self.i, self.j, self.ranges_m, self.nlos_hint, sigma_m)
 
     @property
     def misclassified_fraction(self) -> float:
-        """Share of pairs whose hint disagrees with the truth."""
-        return float(np.mean(self.pair_flipped)) if self.pair_flipped.size else 0.0
+        """Share of measured pairs whose hint (the model's, then any injected flip) disagrees
+        with the truth."""
+        wrong = (self.pair_hint != self.pair_nlos)[self.pair_valid]
+        return float(np.mean(wrong)) if wrong.size else 0.0
+
+    def hint_errors(self) -> dict[str, float | None]:
+        """Realised misclassification over the measured pairs: the share of LOS pairs hinted
+        NLOS and of NLOS pairs hinted LOS (None where there are none)."""
+        los = self.pair_valid & ~self.pair_nlos
+        nlos = self.pair_valid & self.pair_nlos
+        return {
+            "hint_los_as_nlos": float((self.pair_hint & los).sum() / los.sum())
+            if los.any()
+            else None,
+            "hint_nlos_as_los": float((~self.pair_hint & nlos).sum() / nlos.sum())
+            if nlos.any()
+            else None,
+        }
 
 
 def station_ranges(
@@ -106,12 +127,15 @@ def station_ranges(
     misclassified: float = 0.0,
 ) -> StationRanges:
     """``samples`` ranges of every pair as a static link (module docstring)."""
-    static = dataclasses.replace(model, los_sigma_m=0.0).sample(links.links, rng)
+    static = dataclasses.replace(model, los_sigma_m=0.0, range_sigma_per_m=0.0).sample(
+        links.links, rng
+    )
     p = len(links.i)
-    noise = rng.normal(0.0, model.los_sigma_m, (samples, p))
+    sigma = model.range_sigma_m(links.links.distance_m)
+    noise = rng.normal(0.0, 1.0, (samples, p)) * sigma
     dis = np.maximum(static.dis_m[None] + noise, 0.0)
     flipped = rng.random(p) < misclassified
-    hint = links.nlos ^ flipped
+    hint = static.nlos_hint ^ flipped
     return StationRanges(
         i=np.broadcast_to(links.i, (samples, p)).reshape(-1),
         j=np.broadcast_to(links.j, (samples, p)).reshape(-1),
@@ -119,6 +143,8 @@ def station_ranges(
         nlos_hint=np.broadcast_to(hint, (samples, p)).reshape(-1),
         pair_nlos=links.nlos.copy(),
         pair_flipped=flipped,
+        pair_hint=hint,
+        pair_valid=np.isfinite(static.dis_m),
     )
 
 
