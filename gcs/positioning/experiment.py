@@ -29,6 +29,29 @@ them. Floor-wide: at the largest σ every free cell of a grid is located ``floor
 times with the deployed set; the per-cell RMSE and CRLB maps and their 95th percentiles are
 reported.
 
+**Cooperative** (issue 11): the figures above locate the tag from the deployed stations' true
+positions; nobody knows those indoors. At each σ the deployed stations are also located by the
+network solve (``network.solve_network``) from their own inter-station ranges: ``network_trials``
+times, ``network_samples`` ranges per pair in range through the scenario's UWB model (static
+links, the model's own NLOS hints, so the realised misclassification is the model's, reported as
+``station_hint_*``) and drifted landing priors (``network_sim.drift_sigma``: 1 % of the straight
+distance from the start box, 0.1 m at least), the three start-box stations surveyed. Reported:
+``station_network_rmse_m`` over the free stations against its bound J_net⁻¹
+(``station_network_crlb_m``, LOS pairs with σ_ij = σ(d_ij)/√n, the priors) and beside the
+landing chain's ``station_chain_rmse_m`` (located stations only; ``chain_lost_fraction``); then
+the tag fixed (all hinted-LOS anchors, robust) from the *solved* positions,
+``deployed_coop_rmse_m``, against the cooperative CRLB ``deployed_coop_crlb_m``: the tag's block
+of the inverse Fisher matrix of the joint problem (free stations and tag, the network's ranges,
+the priors and the tag's ranges to the anchors its fix used),
+
+    J = [[UᵀR⁻¹U, −UᵀR⁻¹V], [−VᵀR⁻¹U, J_net + VᵀR⁻¹V]],   J_tag = Schur = Uᵀ(R + V J_net⁻¹ Vᵀ)⁻¹U
+
+(V the tag ranges' Jacobian in the anchors, −u_n in anchor n's block; ``network.tag_crlb``
+with the network bound's joint covariance), RMS over trials of √tr J_tag⁻¹. Every estimator's
+RMSE is also given as a ratio to its bound (``*_crlb_ratio``). The tag trials are spread over
+the network solves (trial t on solve t mod ``network_trials``), so the station errors enter the
+tag figure as they would, correlated across the anchors of one solve.
+
 Every estimator sees ranges with the antenna-delay calibration applied: the mean LOS error of
 the modules (``UwbErrorModel.mean_los_bias_m``, 8 cm with the realistic multipath, 0 in the
 ideal model) is taken off every range, as a deployment calibrated in LOS at a surveyed
