@@ -248,12 +248,14 @@ def cooperative(
     sig_prior[fixed] = np.inf
     positions = np.full((network_trials, k_total, 2), np.nan)
     nees, rejected, wrong, los_nlos, nlos_los, converged = [], [], [], [], [], []
+    landed = []  # the realised drift of the reported landing positions
     for t in range(network_trials):
         rr = station_ranges(links, model, rng, samples)
         rr = dataclasses.replace(rr, ranges_m=rr.ranges_m - cal)
         prior = drifted_priors(truth, np.where(fixed, 0.0, sig_prior), rng)
         sol = solve_network(rr.summary(sigma), prior, fixed, sig_prior)
         positions[t] = sol.positions
+        landed.append(np.linalg.norm(prior - truth, axis=1)[~fixed])
         e = (sol.positions - truth)[~fixed]
         nees.append(np.einsum("ka,kab,kb->k", e, np.linalg.inv(sol.covariance[~fixed]), e).mean())
         rejected.append(sol.rejected.mean())
@@ -287,6 +289,7 @@ def cooperative(
         "station_network_crlb_m": station_bound,
         "station_network_crlb_ratio": _ratio(station_rmse, station_bound),
         "station_network_max_error_m": float(station_err.max()),
+        "station_landing_rmse_m": _rms(np.concatenate(landed)),
         "station_network_nees": float(np.mean(nees)),
         "station_network_rejected_fraction": float(np.mean(rejected)),
         "station_network_converged_fraction": float(np.mean(converged)),

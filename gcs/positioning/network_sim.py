@@ -197,8 +197,9 @@ def station_rmse_comparison(
       (drift priors used as the start only); ``network_same_draws_crlb_m`` the bound of one
       draw per LOS pair without priors.
     * ``network_rmse_m``: the network solve on ``samples`` ranges per pair (static links,
-      ``misclassified`` hints flipped) with the drift priors; beside it its CRLB
-      (``network_crlb_m``, from the LOS pairs) and mean NEES (2 when consistent).
+      the model's own hints, and ``misclassified`` of them flipped) with the drift priors;
+      beside it its CRLB (``network_crlb_m``, from the LOS pairs) and mean NEES (2 when
+      consistent).
     """
     truth = np.asarray(stations, dtype=float)
     model = model or UwbErrorModel.for_world(world)

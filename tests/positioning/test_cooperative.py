@@ -107,6 +107,7 @@ def test_small_scenario_reports_the_cooperative_figures(tmp_path):
         for key in COOP_KEYS:
             assert isinstance(row[key], float) and math.isfinite(row[key]), key
         assert row["deployed_coop_crlb_m"] >= row["deployed_coop_known_anchor_crlb_m"]
+        assert row["station_landing_rmse_m"] > 0
     coop = report["cooperative"]
     assert coop["network_trials"] == 2 and coop["samples_per_pair"] == 5
     assert math.isfinite(coop["drift_prior_sigma_median_m"])
