@@ -12,16 +12,8 @@ import numpy as np
 from gcs.positioning.network import network_crlb, tag_crlb
 from gcs.positioning.network_sim import station_links, station_ranges
 from sim_vehicle.uwb_model import UwbErrorModel
+from tests.positioning.test_network import _numeric_jacobian
 from tests.util import REPO_ROOT, module_command, subprocess_env
-
-
-def _numeric_jacobian(fn, theta: np.ndarray, h: float = 1e-6) -> np.ndarray:
-    cols = []
-    for k in range(theta.size):
-        e = np.zeros_like(theta)
-        e[k] = h
-        cols.append((fn(theta + e) - fn(theta - e)) / (2 * h))
-    return np.stack(cols, axis=1)
 
 
 def test_cooperative_crlb_is_the_tag_block_of_the_inverse_joint_fisher_matrix():
