@@ -59,6 +59,7 @@ class VehicleAiding:
         self.reports: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self.frames = 0
         self.ranges = 0
+        self.range_offset_m = 0.0  # the network's calibrated LOS offset, off every range
 
     def odometry(
         self,
@@ -126,7 +127,8 @@ class VehicleAiding:
                     continue
                 cov = tuple(c * PEER_COV_FACTOR for c in peer.P)
                 dz = height - self.altitude[other]
-            used += f.update_range(r.dis_m, xy, cov, dz, r.nlos_hint, at) == "used"
+            dis = r.dis_m - self.range_offset_m
+            used += f.update_range(dis, xy, cov, dz, r.nlos_hint, at) == "used"
         self.ranges += used
         return used
 

@@ -1141,6 +1141,9 @@ class Supervisor:
         net = self.network_solver.network
         for node in solution.nodes.tolist():
             self.positioning.set_anchor(node, net.anchor_position(node))
+        self.positioning.range_offset_m = net.range_offset_m
+        if self.aiding is not None:
+            self.aiding.range_offset_m = net.range_offset_m
         detail = solution.event()
         self.log_event("gcs", "network_solve", None, solve_s=round(seconds, 4), **detail)
         sysid = {s.entry.uwb_node: s.sysid for s in self.uavs}

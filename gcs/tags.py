@@ -113,6 +113,7 @@ class TagPositioning:
         self.frames = 0
         self.ranges_used = 0
         self.restarts = 0  # trackers restarted at a fix they had diverged from
+        self.range_offset_m = 0.0  # the network's calibrated LOS offset, off every range
 
     def set_anchor(self, node: int, position: Iterable[float]) -> None:
         """A base station registered at ``position`` (x, y) m: its ranges count from now on."""
@@ -132,7 +133,8 @@ class TagPositioning:
         if reporter not in vehicles and reporter not in anchors:  # a tag's own report
             touched[reporter] = []
         for node in frame.nodes:
-            if not math.isfinite(node.dis_m):
+            dis = node.dis_m - self.range_offset_m
+            if not math.isfinite(dis):
                 continue
             if reporter in anchors and node.id not in vehicles and node.id not in anchors:
                 tag, anchor = node.id, reporter
@@ -141,11 +143,11 @@ class TagPositioning:
             else:
                 continue
             hint = node.rx_rssi_dbm - node.fp_rssi_dbm > NLOS_RSSI_GAP_DB
-            est = self.bank.update(tag, anchor, t, node.dis_m, hint)
+            est = self.bank.update(tag, anchor, t, dis, hint)
             state = self._state(tag)
             state.latest[anchor] = (t, self._floor_range(est.range_m), est.nlos)
             if est.accepted and not hint:
-                touched.setdefault(tag, []).append((anchor, self._floor_range(node.dis_m), hint))
+                touched.setdefault(tag, []).append((anchor, self._floor_range(dis), hint))
             else:
                 touched.setdefault(tag, [])
         out = []

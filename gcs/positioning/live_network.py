@@ -22,7 +22,9 @@ of module time have passed. :meth:`LiveNetwork.request` snapshots the rings into
 
 The problem handed to ``solve_network`` (module docstring of ``gcs.positioning.network``):
 
-    pairs     summarise_ranges over every ring sample (trimmed mean d_ij, σ_ij = σ̃/√n_ij)
+    pairs     summarise_ranges over every ring sample (trimmed mean d_ij, σ_ij = σ̃/√n_ij),
+              less the range offset b̂ calibrated on the surveyed start-box pairs
+              (``calibrate_offset``; its σ_b goes into the covariance)
     fixed     the three start-box stations, at their registered (surveyed) positions
     priors    x̄_k = station k's registered landing position, P_k = σ_k² I, σ_k the
               per-axis σ registered with it: the UWB-aided position's covariance
@@ -53,7 +55,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcs.positioning.network import NetworkSolution, solve_network, summarise_ranges
+from gcs.positioning.network import (
+    NetworkSolution,
+    calibrate_offset,
+    shift_ranges,
+    solve_network,
+    summarise_ranges,
+)
 from uwb_driver.frame import NLOS_RSSI_GAP_DB, NodeFrame
 
 RING_SAMPLES = 64  # newest samples kept per pair: ~6 s at 5 Hz from both ends
@@ -102,6 +110,8 @@ class LiveSolution:
     links_rejected: int
     residual_rms_m: float  # over the pairs in the final fit
     iterations: int
+    range_offset_m: float  # b̂, taken off every range (the tracker's too)
+    range_offset_sigma_m: float
 
     @property
     def sigma_m(self) -> np.ndarray:
@@ -126,6 +136,8 @@ class LiveSolution:
             "residual_rms_m": _round(self.residual_rms_m, 4),
             "iterations": self.iterations,
             "converged": self.converged,
+            "range_offset_m": _round(self.range_offset_m, 4),
+            "range_offset_sigma_m": _round(self.range_offset_sigma_m, 4),
             "max_sigma_m": _round(float(self.sigma_m.max()), 4) if len(self.nodes) else None,
             "max_shift_m": _round(
                 float(np.linalg.norm(self.positions - self.registered, axis=1).max()), 4
@@ -143,8 +155,14 @@ def solve(request: SolveRequest) -> LiveSolution:
     """Summarise the samples per pair and solve the network (pure; any thread)."""
     i, j, ranges_m, nlos_hint = request.samples()
     pairs = summarise_ranges(i, j, ranges_m, nlos_hint, request.sigma_m)
+    offset, offset_sigma = calibrate_offset(pairs, request.registered, request.fixed)
     result: NetworkSolution = solve_network(
-        pairs, request.registered, request.fixed, request.prior_sigma_m, initial=request.initial
+        shift_ranges(pairs, offset),
+        request.registered,
+        request.fixed,
+        request.prior_sigma_m,
+        initial=request.initial,
+        offset_sigma_m=offset_sigma,
     )
     resid = result.residuals_m[result.used]
     return LiveSolution(
@@ -162,6 +180,8 @@ def solve(request: SolveRequest) -> LiveSolution:
         links_rejected=int(result.rejected.sum()),
         residual_rms_m=float(np.sqrt(np.mean(resid**2))) if resid.size else math.nan,
         iterations=int(result.iterations),
+        range_offset_m=offset,
+        range_offset_sigma_m=offset_sigma,
     )
 
 
@@ -327,6 +347,15 @@ class LiveNetwork:
         to their registered positions: a wrong fit is worse than a landing report."""
         self.solution = solution
         self.solves += 1
+
+    @property
+    def range_offset_m(self) -> float:
+        """The range offset calibrated by the latest converged solve (0 before one, or while
+        no surveyed pair has ranged): what the tracker and the aiding take off their ranges."""
+        s = self.solution
+        if s is None or not s.converged or not s.range_offset_sigma_m > 0:
+            return 0.0
+        return s.range_offset_m
 
     def anchor_position(self, node: int) -> np.ndarray:
         """Where the tag tracker puts station ``node``: solved if usable, else registered."""

@@ -11,12 +11,31 @@ Repeated ranges of one pair are reduced to one robust statistic before the solve
 
     m_ij = median_s d_ijs,   s_ij = 1.4826 · median_s |d_ijs − m_ij|          (MAD)
     kept = {s : |d_ijs − m_ij| ≤ g · max(s_ij, σ)}
-    d_ij = mean_{s∈kept} d_ijs,     σ_ij = σ̃_ij / √|kept|
-    σ̃_ij = σ, unless the kept samples' variance v exceeds σ²·χ²_{0.99}(n−1)/(n−1): then √v
+    d_ij = mean_{s∈kept} d_ijs,     σ_ij = σ̃_ij / √n,   n = |kept|
+    σ̃_ij² = max(σ², (ν₀σ² + (n−1)v) / (ν₀ + n − 1))
 
-so a pair costs one residual however many samples it has, a stray sample does not move it,
-and a pair whose samples scatter more than LOS noise is down-weighted. A pair is hinted LOS
-when most of its samples are (``rx − fp ≤ 6 dB``).
+with v the kept samples' variance: the posterior mean of a scaled-inverse-χ² prior of ν₀ =
+``PRIOR_DOF`` degrees of freedom at the datasheet σ, floored at σ. A pair of few samples
+keeps σ; one of many takes its own scatter, so the LOS multipath of real modules (a spread
+above the Gaussian σ, not in any datasheet figure) widens the covariance where it is. A pair
+costs one residual however many samples it has, and a stray sample does not move it. A pair
+is hinted LOS when most of its samples are (``rx − fp ≤ 6 dB``).
+
+Range offset (``calibrate_offset``)
+-----------------------------------
+Every DW1000-class range carries a small positive LOS bias (unresolved multipath delays the
+leading edge; Decawave APS011), which an antenna-delay calibration at a surveyed distance
+takes off (APS014). The surveyed (fixed) stations are that calibration in situ: over their
+hinted-LOS pairs (F of them), with D_ij the surveyed distances,
+
+    b̂ = Σ w_ij (d_ij − D_ij) / Σ w_ij,   w_ij = 1/σ_ij²,   σ_b² = 1 / Σ w_ij
+
+and b̂ comes off every pair's range before the solve. Its error δb is common to every range,
+so it moves the solution along one direction: with the least-squares sensitivity
+
+    s = ∂x̂/∂b = H⁻¹ Σ_A a_ij / σ_ij²
+
+the covariance gains σ_b² s sᵀ (``offset_sigma_m``).
 
 Robust network solve (``solve_network``)
 ----------------------------------------
@@ -110,6 +129,7 @@ Everything here is a pure function of numpy arrays: no I/O, no clock, no randomn
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -117,7 +137,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import splu
-from scipy.stats import chi2
 
 from gcs.positioning.fix import _initial_guess, locate_batch
 
@@ -125,7 +144,7 @@ CAUCHY_C = 2.3849  # 95 % asymptotic efficiency on Gaussian residuals
 SOFT_L1_C = 1.0
 DEFAULT_GATE = 3.0
 TRIM_GATE = 3.0  # per-pair sample trimming, in units of max(MAD, σ)
-SPREAD_QUANTILE = 0.99  # a pair's own spread replaces σ above this χ² quantile
+PRIOR_DOF = 10  # ν₀: a pair's own scatter outweighs the datasheet σ beyond ~10 samples
 WEAK_PRIOR_M = 1e3  # σ of the prior of a station without one
 MAX_REJECTION_ROUNDS = 30
 DENSE_MAX = 2000  # unknowns up to which the normal matrix is dense
@@ -211,10 +230,8 @@ def summarise_ranges(
     sq = np.bincount(
         group, weights=np.where(keep, (d - mean[group]) ** 2, 0.0), minlength=first.size
     )
-    dof = np.maximum(kept - 1, 1)
-    var = sq / dof
-    limit = sigma_m**2 * chi2.ppf(SPREAD_QUANTILE, dof) / dof
-    scatter = np.where((kept > 1) & (var > limit), np.sqrt(var), sigma_m)
+    pooled = (PRIOR_DOF * sigma_m**2 + sq) / (PRIOR_DOF + np.maximum(kept - 1, 0))
+    scatter = np.sqrt(np.maximum(pooled, sigma_m**2))
     los = np.bincount(group, weights=~hint, minlength=first.size) * 2 > total
     k = key[first]
     return PairRanges(
@@ -227,6 +244,26 @@ def summarise_ranges(
         los_hint=los,
         samples=total.astype(np.intp),
     )
+
+
+def calibrate_offset(
+    pairs: PairRanges, positions: np.ndarray, fixed: np.ndarray
+) -> tuple[float, float]:
+    """(b̂, σ_b): the common range offset from the hinted-LOS pairs between ``fixed`` (surveyed)
+    stations at ``positions`` (K, 2), and its σ; (0, 0) when no such pair was measured."""
+    fix = np.asarray(fixed, dtype=bool)
+    both = fix[pairs.i] & fix[pairs.j] & pairs.los_hint
+    if not both.any():
+        return 0.0, 0.0
+    pos = np.asarray(positions, dtype=float)
+    surveyed = np.linalg.norm(pos[pairs.i[both]] - pos[pairs.j[both]], axis=1)
+    w = 1.0 / pairs.sigma_m[both] ** 2
+    return float(np.sum(w * (pairs.range_m[both] - surveyed)) / w.sum()), float(w.sum() ** -0.5)
+
+
+def shift_ranges(pairs: PairRanges, offset_m: float) -> PairRanges:
+    """The same pairs with ``offset_m`` taken off every range."""
+    return dataclasses.replace(pairs, range_m=pairs.range_m - offset_m)
 
 
 # ----- the normal equations ------------------------------------------------------------------
@@ -467,6 +504,24 @@ class _Problem:
         return x, max_iter, False
 
 
+def _offset_sensitivity(
+    problem: _Problem, x: np.ndarray, active: np.ndarray, h: np.ndarray | sp.csc_matrix
+) -> np.ndarray:
+    """∂x̂/∂b (2K,), zero on fixed stations: how the least-squares solution moves per metre
+    added to every range of the ``active`` pairs (H⁻¹ Σ a_ij/σ_ij²)."""
+    i, j = problem.i[active], problem.j[active]
+    u, _ = _unit_vectors(x, i, j)
+    weight = 1.0 / problem.sigma[active] ** 2
+    pull = _gradient(
+        problem.index, problem.n_free, i, j, u, weight, problem.prior_info, np.zeros_like(x)
+    )
+    moved = _solve_spd(h, np.zeros(h.shape[0]), pull)
+    out = np.zeros((len(problem.index), 2))
+    free = problem.index >= 0
+    out[free] = moved.reshape(-1, 2)[problem.index[free]]
+    return out.reshape(-1)
+
+
 def _relocate(
     problem: _Problem, x: np.ndarray, candidate: np.ndarray, c: float, gate: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -594,6 +649,7 @@ def solve_network(
     relocate: bool = True,
     one_sided: bool = True,
     refit: bool = True,
+    offset_sigma_m: float = 0.0,
     max_iterations: int = 100,
     tol_m: float = 1e-4,
     cost_rtol: float = COST_RTOL,
@@ -610,7 +666,8 @@ def solve_network(
     than ``cost_rtol`` of itself in an iteration; ``relocate`` moves stations caught in a
     wrong basin to their consensus fix; ``one_sided`` keeps ranges shorter than the fit
     quadratic (NLOS only lengthens); ``refit`` refits the survivors with plain least
-    squares.
+    squares; ``offset_sigma_m`` the σ of a range offset common to every pair (a calibration's,
+    ``calibrate_offset``), added to the covariance along its sensitivity.
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
@@ -689,6 +746,9 @@ def solve_network(
     final = "linear" if refit else loss
     h, _ = problem.normal(x, active, final, c)
     joint = _joint_covariance(h, problem.index)
+    if offset_sigma_m > 0 and problem.n_free:
+        along = _offset_sensitivity(problem, x, active, h)
+        joint += offset_sigma_m**2 * np.outer(along, along)
     z = problem.z(x)
     return NetworkSolution(
         positions=x,

@@ -58,9 +58,9 @@ def test_demo_flies_reports_and_cleans_up(tmp_path: Path) -> None:
     # The final network solve, scored against the simulator's truth after the run.
     truth = summary["network"]["truth"]
     assert truth["stations"] == summary["base_stations"] - 3, summary["network"]
-    # Within 15 cm, not 3σ: the realistic UWB model's static LOS multipath is not in the
-    # solve's covariance yet (docs/error_model.md, issue 11).
-    assert truth["solved_rmse_m"] < max(3 * truth["predicted_rmse_m"], 0.15), truth
+    # Within 3σ of the truth (5 cm at least): the range offset calibrated on the start box
+    # takes the LOS multipath bias out, and each pair's own spread is in the covariance.
+    assert truth["solved_rmse_m"] < max(3 * truth["predicted_rmse_m"], 0.05), truth
     assert "gcs demo: network solve of" in output
     stats = json.loads((out / "sim_stats.json").read_text())  # written as the simulator stops
     assert all(not v["armed"] for v in stats["vehicles"])

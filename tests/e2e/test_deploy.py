@@ -128,9 +128,9 @@ def test_deploy_small(
     truth = {v["sysid"]: v["position"] for v in stats["vehicles"]}
     scored = rundir.network_errors(network, truth)
     assert scored["stations"] == len(flown), scored
-    # Within 15 cm, not 3σ: the realistic UWB model's static LOS multipath (docs/error_model.md)
-    # is not in the solve's covariance yet (NEES ~50 here; issue 11).
-    assert scored["solved_rmse_m"] < max(3 * scored["predicted_rmse_m"], 0.15), scored
+    # Within 3σ of the truth (5 cm at least): the range offset calibrated on the start box
+    # takes the LOS multipath bias out, and each pair's own spread is in the covariance.
+    assert scored["solved_rmse_m"] < max(3 * scored["predicted_rmse_m"], 0.05), scored
     if drift:  # UWB aiding took the drift out of the landing reports (issue 11: ≤ 0.3 m); the
         # solve, on the same ranges, keeps them there (it cut un-aided reports by 3×)
         assert scored["registered_rmse_m"] < 0.3, scored

@@ -37,13 +37,19 @@ def _layout(world: World, rng: np.random.Generator, count: int) -> np.ndarray:
 
 
 def _collect(
-    world: World, truth: np.ndarray, registered: np.ndarray, seconds: float, seed: int
+    world: World,
+    truth: np.ndarray,
+    registered: np.ndarray,
+    seconds: float,
+    seed: int,
+    model: UwbErrorModel | None = None,
 ) -> tuple[LiveNetwork, ConsoleEngine]:
     """Console bytes for ``seconds`` of the static stations, decoded and fed to a LiveNetwork
     that knows the stations at their ``registered`` positions (the first three fixed)."""
     nodes = {k + 1: NodeState(Role.ANCHOR, (x, y, BASE_HEIGHT_M)) for k, (x, y) in enumerate(truth)}
-    # The ideal model: the solve's covariance assumes Gaussian LOS noise and an exact hint.
-    model = UwbErrorModel.ideal(los_sigma_m=SIGMA_M, max_range_m=world.spec.uwb.max_range_m)
+    # By default the ideal model: Gaussian LOS noise and an exact hint, as the bound assumes.
+    if model is None:
+        model = UwbErrorModel.ideal(los_sigma_m=SIGMA_M, max_range_m=world.spec.uwb.max_range_m)
     engine = ConsoleEngine(world, lambda t: nodes, model, base_rate_hz=5.0, seed=seed)
     net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M)
     for k, p in enumerate(registered):
@@ -101,6 +107,33 @@ def test_solve_from_console_frames_is_accurate_and_consistent(
         np.testing.assert_allclose(net.anchor_position(k + 1), expected)
     doc = net.station(4)
     assert doc is not None and doc["sigma_m"] > 0 and len(doc["cov"]) == 3 and not doc["fixed"]
+
+
+def test_realistic_ranges_are_calibrated_on_the_start_box_and_the_covariance_holds() -> None:
+    """The realistic UWB model (LOS multipath: a positive bias and a spread above σ, hints that
+    misclassify): the start box's surveyed pairs calibrate the range offset, and the solve's
+    covariance then holds on average (uncalibrated: 6 cm off and a mean NEES of ~110)."""
+    world = load_world("small")
+    model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
+    nees, errors, offsets = [], [], []
+    for seed in range(1, 6):
+        truth, registered = _scenario(world, 14, seed=seed)
+        net, _ = _collect(world, truth, registered, 8.0, seed=seed + 100, model=model)
+        solution = solve(net.request())
+        assert solution.converged
+        free = ~solution.fixed
+        err = (solution.positions - truth)[free]
+        nees.extend(np.einsum("ka,kab,kb->k", err, np.linalg.inv(solution.covariance[free]), err))
+        errors.extend(np.sum(err**2, axis=1))
+        offsets.append(solution.range_offset_m)
+        assert 0 < solution.range_offset_sigma_m < 0.03
+        net.accept(solution)
+        assert net.range_offset_m == solution.range_offset_m
+    # The trimmed mean of the model's LOS error, E = λ + p·μ_mp = 8 cm before trimming.
+    assert 0.03 < np.mean(offsets) < model.mean_los_bias_m, offsets
+    # 55 stations: the mean of χ²₂ draws is 2; below 3 with margin for their correlation.
+    assert np.mean(nees) < 3.0, np.round(nees, 1)
+    assert np.sqrt(np.mean(errors)) < 0.03
 
 
 def test_rings_keep_memory_bounded_and_the_schedule(open_floor: World) -> None:
