@@ -61,6 +61,7 @@ _GOAL_SEEKING = in_phases(*GOAL_SEEKING)
 _HEADING_FOR_GOAL = in_phases(Phase.TRANSIT, Phase.RETURN)
 _ASSIGNABLE = in_phases(Phase.EXPLORE, Phase.RETURN)
 _DONE = in_phases(Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
+_HOLDING_SLOT = in_phases(Phase.RETURN, Phase.HOME_LANDING, Phase.PARKED)  # a slot each
 
 
 class FieldStack:
@@ -936,7 +937,19 @@ class DeploymentEngine(StationRepair):
     def _send_spares_home(self, t: float, positions: np.ndarray) -> None:
         spares = list(np.nonzero(self.code == CODE[Phase.EXPLORE])[0])
         slots = self._home_slots()
-        free = list(range(len(slots)))
+        # A slot an earlier call gave a spare stays its: two spares sent to one slot would
+        # hover over it, each waiting for the other, until the time limit.
+        held = np.concatenate(
+            [self.goal[_HOLDING_SLOT[self.code]], positions[self.code == CODE[Phase.PARKED]]]
+        )
+        held = held[np.isfinite(held).all(axis=1)]
+        taken = (
+            np.hypot(*(slots[:, None] - held[None]).transpose(2, 0, 1)).min(1)
+            < 0.5 * self.params.stations.home_spacing_m
+            if len(held) and len(slots)
+            else np.zeros(len(slots), dtype=bool)
+        )
+        free = list(np.flatnonzero(~taken))
         centre = slots.mean(axis=0) if len(slots) else positions.mean(axis=0)
         going: list[tuple[int, int]] = []  # (spare, its slot)
         for uav in sorted(spares, key=lambda u: math.dist(positions[u], centre)):

@@ -1010,10 +1010,12 @@ def braking_filter(
     clearance: float,
     accel: float,
     gain: float,
+    floor: float,
     iterations: int,
 ) -> np.ndarray:
     """``gcs.law.braking_filter`` over the candidate ``pairs`` within ``reach``: the caps of
-    every pair and wall point, relaxed together by ``relax_closing_speeds``."""
+    every pair and wall point, relaxed together by ``relax_closing_speeds``; a pair closer
+    than ``floor`` gets the negative cap −(floor − r)·gain: it is sent apart."""
     n, k_max = obstacle_valid.shape
     keep = np.empty(pairs.shape[0], dtype=np.int64)
     count = 0
@@ -1035,7 +1037,7 @@ def braking_filter(
         r = distance[keep[q]]
         unit[q, 0] = nx / _floor(r, 1e-9)
         unit[q, 1] = ny / _floor(r, 1e-9)
-        cap[q] = _braking_curve(r - separation, accel, gain)
+        cap[q] = _braking_curve(r - separation, accel, gain) if r >= floor else (r - floor) * gain
         both = steered[a] and steered[b]
         share_i[q] = 0.5 if both else (1.0 if steered[a] else 0.0)
         share_j[q] = 0.5 if both else (1.0 if steered[b] else 0.0)
@@ -1083,7 +1085,7 @@ def interaction_step(
     Parameter tuples, all floats: ``keep_right_params`` (reach, speed); ``repulsion`` (r0, p0
     between UAVs, r0, p0 from obstacles); ``alignment`` (cutoff, v^f, r0^f, F_s, a^f, p^f);
     ``shill`` (v_shill, r0_shill, a_shill, p_shill); ``limits`` (v_max, a_max, dt);
-    ``braking`` (reach, separation, clearance, a, p).
+    ``braking`` (reach, separation, clearance, a, p, floor).
     """
     n, k_max = obstacle_valid.shape
     distance = pair_distances(positions, pairs)
@@ -1126,7 +1128,7 @@ def interaction_step(
     for u in range(n):
         if not steered[u]:
             limited[u, 0], limited[u, 1] = 0.0, 0.0
-    brake_reach, separation, clearance, accel, gain = braking
+    brake_reach, separation, clearance, accel, gain, floor = braking
     return braking_filter(
         positions,
         limited,
@@ -1140,6 +1142,7 @@ def interaction_step(
         clearance,
         accel,
         gain,
+        floor,
         iterations,
     )
 

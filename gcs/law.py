@@ -408,7 +408,8 @@ def braking_filter(
     """Cap every closing speed at what the braking curve allows (a safety filter).
 
     For UAVs i, j at distance r with unit vector n from i to j, the closing speed
-    s = (v_i − v_j)·n may not exceed D(r − r_sep, a, p) (eq. 17). The excess is removed along
+    s = (v_i − v_j)·n may not exceed D(r − r_sep, a, p) (eq. 17), nor −(r_floor − r)·p where
+    r < r_floor (``uav_floor_m``: there the pair is sent apart). The excess is removed along
     n, shared between the two when both are steered, taken by the steered one otherwise.
     Detected obstacle points are static neighbours with clearance r_obs. This is eq. 19's
     rule on the commanded velocity instead of the measured one, radial only and at full gain:
@@ -440,6 +441,7 @@ def braking_filter(
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
     cap = held_braking_curve(r - params.uav_separation_m, a, p, np.maximum(hold[i], hold[j]))
+    cap = np.where(r < params.uav_floor_m, (r - params.uav_floor_m) * p, cap)  # sent apart
     if measured is not None:
         lag_i = np.einsum("pk,pk->p", measured[i] - desired[i], n)
         lag_j = np.einsum("pk,pk->p", desired[j] - measured[j], n)
@@ -668,6 +670,7 @@ def _interaction_constants(
             float(braking.obstacle_clearance_m),
             float(braking.accel_m_s2),
             float(braking.gain_per_s),
+            float(braking.uav_floor_m),
         ),
     )
     return float(reach), constants

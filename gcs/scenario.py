@@ -90,10 +90,17 @@ class BrakingParams(_Block):
 
     The closing speed of two UAVs, or of a UAV and a detected obstacle point, is capped at
     D(r − separation, a, p) (eq. 17): what can still be braked away before they get closer
-    than ``separation``.
+    than ``separation``. Closer than ``uav_floor_m`` the cap turns negative,
+    −(floor − r)·p: the pair is sent apart. The curve only stops closing, and what the
+    commands do not show (a drifting vehicle's scale error flies it 1–2 % faster than told,
+    seen only as its fused position creeps) would otherwise close a pair held inside the
+    separation until it touches.
     """
 
     uav_separation_m: float = Field(0.9, gt=0, description="Closest two UAVs may get, m.")
+    uav_floor_m: float = Field(
+        0.65, gt=0, description="A pair closer than this is sent apart (a last resort), m."
+    )
     obstacle_clearance_m: float = Field(0.45, gt=0, description="Closest to an obstacle, m.")
     accel_m_s2: float = Field(2.0, gt=0, description="a of D: the braking assumed, m/s².")
     gain_per_s: float = Field(2.0, gt=0, description="p of D, 1/s.")

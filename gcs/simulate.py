@@ -44,7 +44,8 @@ from sim_vehicle.world import World, wedge_minima
 
 from . import metrics, repair
 from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
-from .positioning.aided import MODULE_HEIGHT_M, AidedPosition
+from .positioning.aided import MODULE_HEIGHT_M, AidedPosition, AidingParams
+from .positioning.network import calibrate_offset, summarise_ranges
 from .scans import sector_map
 from .scenario import Mission, mission_of
 
@@ -57,6 +58,8 @@ RANGES_PER_REPORT = 12  # nearest stations fused per report (a LinkTrack frame l
 PEER_RANGE_M = 6.0  # ranges to other flying vehicles fused within this (their separation)
 PEER_COV_FACTOR = 3.0
 NLOS_GAP_DB = 6.0  # the receiver's hint: rx − fp > 6 dB
+CALIBRATION_SAMPLES = 64  # per start-box pair: the live network's ring (RING_SAMPLES)
+AIDING_SIGMA_M = AidingParams().range_sigma_m
 _AIRBORNE = in_phases(*AIRBORNE)  # by phase code
 
 
@@ -352,6 +355,21 @@ class _UwbAiding:
         self.filters = [AidedPosition() for _ in range(n)]
         self.cov: dict[int, tuple[float, float, float]] = {}  # a station's, by vehicle
         self.ranges = 0
+        self.range_offset_m: float | None = None  # calibrated once the start box stands
+
+    def _calibrate(self, where: np.ndarray) -> float:
+        """The live network's range offset (``calibrate_offset``): a ring of ranges between
+        each pair of the first three (surveyed) stations at ``where`` (3, 2)."""
+        i, j = np.triu_indices(len(where), 1)
+        i, j = np.repeat(i, CALIBRATION_SAMPLES), np.repeat(j, CALIBRATION_SAMPLES)
+        up = np.full((len(i), 1), MODULE_HEIGHT_M)
+        m = self.model.measure(
+            self.world, np.hstack([where[i], up]), np.hstack([where[j], up]), self.rng
+        )
+        dis = np.asarray(m.dis_m, dtype=float).reshape(-1)
+        nlos = (np.asarray(m.rx_rssi_dbm) - np.asarray(m.fp_rssi_dbm)).reshape(-1) > NLOS_GAP_DB
+        pairs = summarise_ranges(i, j, dis, nlos, AIDING_SIGMA_M)
+        return calibrate_offset(pairs, where, np.ones(len(where), dtype=bool))[0]
 
     def step(
         self,
@@ -375,6 +393,9 @@ class _UwbAiding:
             return known
         uavs = np.array([u for u, _ in stations])
         where = np.array([p for _, p in stations], dtype=float).reshape(-1, 2)
+        if self.range_offset_m is None and len(stations) >= 3:
+            self.range_offset_m = self._calibrate(where[:3])
+        offset = self.range_offset_m or 0.0
         d = np.linalg.norm(known[aloft, None, :] - where[None], axis=2)
         k = min(RANGES_PER_REPORT, len(stations))
         near = np.argsort(d, axis=1)[:, :k]
@@ -383,7 +404,7 @@ class _UwbAiding:
         a = np.column_stack([truth[rows, :2], truth[rows, 2] + MODULE_HEIGHT_M])
         b = np.column_stack([truth[uavs[cols], :2], np.full(len(cols), MODULE_HEIGHT_M)])
         m = self.model.measure(self.world, a, b, self.rng)
-        dis = np.asarray(m.dis_m, dtype=float).reshape(-1)
+        dis = np.asarray(m.dis_m, dtype=float).reshape(-1) - offset
         nlos = (np.asarray(m.rx_rssi_dbm) - np.asarray(m.fp_rssi_dbm)).reshape(-1) > NLOS_GAP_DB
         zero = (0.0, 0.0, 0.0)
         for j in np.flatnonzero(np.isfinite(dis)).tolist():
@@ -408,7 +429,7 @@ class _UwbAiding:
         a = np.column_stack([truth[pairs[:, 0], :2], truth[pairs[:, 0], 2] + MODULE_HEIGHT_M])
         b = np.column_stack([truth[pairs[:, 1], :2], truth[pairs[:, 1], 2] + MODULE_HEIGHT_M])
         m = self.model.measure(self.world, a, b, self.rng)
-        dis = np.asarray(m.dis_m, dtype=float).reshape(-1)
+        dis = np.asarray(m.dis_m, dtype=float).reshape(-1) - (self.range_offset_m or 0.0)
         nlos = (np.asarray(m.rx_rssi_dbm) - np.asarray(m.fp_rssi_dbm)).reshape(-1) > NLOS_GAP_DB
         for j in np.flatnonzero(np.isfinite(dis)).tolist():
             i, k = int(pairs[j, 0]), int(pairs[j, 1])

@@ -224,11 +224,19 @@ def test_a_lagging_lead_slows_its_follower_and_a_pair_too_close_separates():
     v = safety.filter(np.arange(2), positions, desired, np.ones(2, bool), fast)
     assert v[0, 0] - v[1, 0] == pytest.approx(cap - 0.3, abs=1e-6)
     # Closer than the separation, hovering: pushed apart along the line, the cut shared.
-    close = np.array([[8.0, 10.0], [8.5, 10.0]])
+    close = np.array([[8.0, 10.0], [8.7, 10.0]])  # inside the separation, outside the floor
     still = np.zeros((2, 2))
     v = safety.filter(np.arange(2), close, still, np.ones(2, bool), still)
-    opening = (b.uav_separation_m - 0.5) * p / (1 + p * hold)
+    opening = (b.uav_separation_m - 0.7) * p / (1 + p * hold)
     assert v[1, 0] - v[0, 0] == pytest.approx(opening, abs=1e-6)
+    assert v[0, 0] == pytest.approx(-v[1, 0]) and v[:, 1] == pytest.approx([0.0, 0.0])
+    # Inside the floor (0.5 m: touching), the braking filter sends them apart too: its cap
+    # −(floor − r)·p, lowered by the push's opening the hovering pair has not picked up yet.
+    close[1, 0] = 8.5
+    v = safety.filter(np.arange(2), close, still, np.ones(2, bool), still)
+    push = (b.uav_separation_m - 0.5) * p / (1 + p * hold)
+    floor = (b.uav_floor_m - 0.5) * p
+    assert v[1, 0] - v[0, 0] == pytest.approx(push + floor, abs=1e-6)
     assert v[0, 0] == pytest.approx(-v[1, 0]) and v[:, 1] == pytest.approx([0.0, 0.0])
 
 
@@ -509,7 +517,7 @@ def test_compiled_interactions_match_the_array_equations(n, spread, seed):
     assert lv == pytest.approx(law.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT), rel=1e-9)
     reach = 0.9 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
     bf = kernels.braking_filter(
-        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 12
+        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 0.65, 12
     )
     expected = law.braking_filter(pos, lv, steered, pts, valid, brk, V_MAX, pairs)
     assert bf == pytest.approx(expected, rel=1e-9)

@@ -218,33 +218,41 @@ def test_engine_warm_up_loads_every_kernel_a_deployment_uses():
     assert len(used) >= 10 and all(count == 1 for count in used.values()), used
 
 
-def test_a_uav_regained_after_the_plan_goes_home() -> None:
+def test_uavs_regained_after_the_plan_go_home_each_to_a_slot_of_its_own() -> None:
     """Lost before the plan and back after it, a UAV is a spare: sent home, not left hovering
-    (exploring) until the time limit."""
+    (exploring) until the time limit, and to a slot no other spare holds (two sent to one slot
+    hover over it, each waiting for the other, until the time limit: seen over MAVLink)."""
     from gcs.deployment import Phase
 
     world, engine, fly = _engine_on_small(seed=3)
     n = engine.n
     pos = fly.pos
-    victim = next(u for u in range(n) if u not in engine.first_three)
-    regained_at = None
+    victims = [u for u in range(n) if u not in engine.first_three][:2]
+    regained: dict[int, float] = {}
     for step in range(1, 900):
         t = step * 0.1
         if step % 2 == 1:
             flying = np.nonzero(pos[:, 2] > 0.05)[0]
-            flying = flying[flying != victim] if regained_at is None else flying
+            flying = flying[~np.isin(flying, [v for v in victims if v not in regained])]
             engine.observe_scans(flying, pos[flying, :2], world.scan(pos[flying, :2]))
         if step == 30:
-            engine.on_lost(victim, t)
-        if regained_at is None and engine.plan_complete:
-            engine.on_regained(victim, t)
-            regained_at = t
+            for victim in victims:
+                engine.on_lost(victim, t)
+        if engine.plan_complete:
+            for k, victim in enumerate(victims):  # one at once, then the other 2 s later
+                if victim not in regained and (k == 0 or t - regained[victims[0]] >= 2.0):
+                    engine.on_regained(victim, t)
+                    regained[victim] = t
         pos = fly.step(t)
-        if regained_at is not None and engine.phase[victim] is not Phase.EXPLORE:
+        if len(regained) == 2 and all(engine.phase[v] is not Phase.EXPLORE for v in victims):
             break
-    assert regained_at is not None, "the plan never completed"
-    assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
-    assert any(e.kind == "spare_return" and e.uav == victim for e in engine.events)
+    assert len(regained) == 2, "the plan never completed"
+    returns = [e for e in engine.events if e.kind == "spare_return"]
+    for victim in victims:
+        assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
+        assert any(e.uav == victim for e in returns)
+    slots = [tuple(e.detail["slot"]) for e in returns]
+    assert len(set(slots)) == len(slots), slots
 
 
 def test_no_sensing_never_completes_exploration_or_cover() -> None:
