@@ -67,19 +67,19 @@ from vehicle_bridge import (
     Vehicle,
 )
 
-from . import layers, preflight, rundir
-from .aiding import VehicleAiding
-from .deployment import AIRBORNE, FLYING, Phase
-from .engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
-from .fleet import FleetFile, UwbEntry, VehicleEntry
-from .network_service import NetworkService
-from .operator import ControlChannel
-from .positioning.live_network import LiveNetwork, LiveSolution
-from .response import ResponseIdentifier
-from .safety import SetpointSafety
-from .scans import engine_scan, resample_scan
-from .scenario import Mission
-from .tags import TagPositioning, UwbFeed
+from .. import layers, preflight, rundir
+from ..aiding import VehicleAiding
+from ..deployment import AIRBORNE, FLYING, Phase
+from ..engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
+from ..fleet import FleetFile, UwbEntry, VehicleEntry
+from ..network_service import NetworkService
+from ..operator import ControlChannel
+from ..positioning.live_network import LiveNetwork, LiveSolution
+from ..response import ResponseIdentifier
+from ..safety import SetpointSafety
+from ..scans import engine_scan, resample_scan
+from ..scenario import Mission
+from ..tags import TagPositioning, UwbFeed
 
 log = logging.getLogger(__name__)
 
