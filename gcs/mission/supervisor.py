@@ -48,8 +48,6 @@ import math
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -69,9 +67,9 @@ from vehicle_bridge import (
 
 from .. import layers, preflight, rundir
 from ..aiding import VehicleAiding
-from ..deployment import AIRBORNE, FLYING, Phase
+from ..deployment import AIRBORNE, Phase
 from ..engine_process import EngineProcess, EngineStartError, TickInput, TickOutput
-from ..fleet import FleetFile, UwbEntry, VehicleEntry
+from ..fleet import FleetFile, UwbEntry
 from ..network_service import NetworkService
 from ..operator import ControlChannel
 from ..positioning.live_network import LiveNetwork, LiveSolution
@@ -80,12 +78,21 @@ from ..safety import SetpointSafety
 from ..scans import engine_scan, resample_scan
 from ..scenario import Mission
 from ..tags import TagPositioning, UwbFeed
+from .documents import run_info, run_summary, stations_doc
+from .slots import (
+    AIRBORNE_STATES,
+    CONTROL_MODES,
+    STEERED,
+    MissionClock,
+    MissionError,
+    RunResult,
+    Slot,
+    SlotState,
+)
 
 log = logging.getLogger(__name__)
 
 ALTITUDE_GAIN = 1.5  # 1/s: altitude hold while flying, as gcs simulate
-MAX_LEAD_S = 0.3  # a position report is carried forward by its velocity at most this long
-CONTROL_MODES = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 LAND_MODES = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
 RESPONSE_EVERY = 5  # setpoint ticks between refreshes of the vehicles' measured lags
 MODE_GRACE_S = 1.0  # vehicle time out of velocity control before the GCS reacts
@@ -96,116 +103,10 @@ PREFLIGHT_REPORT_S = 5.0  # wall s between preflight progress lines
 FINAL_SOLVE_S = 30.0  # wall s the shutdown waits for the network's final solve
 PHASE_NAMES = [p.value for p in Phase]
 PHASE_CODE = {p: k for k, p in enumerate(Phase)}
-STEERED = set(FLYING)
-
-
-class MissionError(Exception):
-    """The mission cannot start: a bad link, missing vehicles, a failed preflight check."""
 
 
 class _StoppedError(Exception):
     """A signal stopped the mission before the deployment started."""
-
-
-class SlotState(Enum):
-    ABSENT = "absent"  # in the fleet file, never heard (allow_partial)
-    GROUND = "ground"  # on the floor, not launched (first three, before launch)
-    LAUNCHING = "launching"
-    FLYING = "flying"  # under velocity control
-    LANDING = "landing"
-    LANDED = "landed"  # confirmed landed and disarmed
-    LOST = "lost"  # silent while the law steered it
-    FAILED = "failed"  # a command failed; landed or landing
-
-
-# Not steered by the law, maybe in the air: steered UAVs keep clear of them.
-AIRBORNE_STATES = {SlotState.LAUNCHING, SlotState.LANDING, SlotState.LOST, SlotState.FAILED}
-
-
-@dataclass
-class Slot:
-    """One fleet-file vehicle as the mission sees it."""
-
-    entry: VehicleEntry
-    uav: int | None = None  # engine index
-    vehicle: Vehicle | None = None
-    state: SlotState = SlotState.ABSENT
-    first_three: bool = False
-    silent: bool = False
-    out_of_control_since: float | None = None
-    reengaged: bool = False
-    reengage_task: asyncio.Task | None = None
-    landing_task: asyncio.Task | None = None
-    last_scan_time: float = -math.inf
-    safety_scan_time: float = -math.inf  # the safety filter's last scan
-    position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # scenario x, y, z
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    aiding: VehicleAiding | None = None  # its odometry fused with its UWB ranges
-    landing_sigma_m: float | None = None  # σ per axis of its registered position
-
-    @property
-    def sysid(self) -> int:
-        return self.entry.sysid
-
-    @property
-    def origin(self) -> np.ndarray:
-        return np.asarray(self.entry.origin, dtype=float)
-
-    def update_position(self, speedup: float) -> bool:
-        """Refresh the scenario-frame position and velocity from LOCAL_POSITION_NED.
-
-        The horizontal position is carried forward by the velocity over the report's age (at
-        most MAX_LEAD_S of vehicle time): at 10 Hz a report is 50 ms old on average, which is
-        12 cm at 2.5 m/s, and twice that between two UAVs closing in, eaten off the braking
-        curve's margin.
-        """
-        t = self.vehicle.telemetry if self.vehicle is not None else None
-        if t is None or t.position_ned is None:
-            return False
-        n, e, _ = t.position_ned
-        vn, ve, vd = t.velocity_ned
-        lead = min(max(time.monotonic() - t.position_time, 0.0) * speedup, MAX_LEAD_S)
-        x0, y0 = self.entry.origin
-        # Height above the ground it last stood on: an estimator's ground is not its origin.
-        self.position = np.array([x0 + e + ve * lead, y0 + n + vn * lead, t.altitude])
-        self.velocity = np.array([ve, vn, -vd])
-        if self.aiding is not None:  # the odometry drifts: the fused position is used
-            self.position[:2] = self.aiding.odometry(
-                self.entry.uwb_node, (x0 + e, y0 + n), t.altitude, self.velocity[:2],
-                t.position_time * speedup, t.position_time, at_xy=self.position[:2],
-            )  # fmt: skip
-        return True
-
-
-def _percentiles(values: list[float]) -> dict[str, float] | None:
-    if not values:
-        return None
-    ms = np.asarray(values) * 1000.0
-    return {f"p{q}": round(float(np.percentile(ms, q)), 2) for q in (50, 90, 99)} | {
-        "max": round(float(ms.max()), 2)
-    }
-
-
-class MissionClock:
-    """Vehicle (mission) time: ``speedup`` × wall time since ``start()``."""
-
-    def __init__(self, speedup: float) -> None:
-        self.speedup = speedup
-        self._t0 = time.monotonic()
-
-    def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.speedup
-
-    def wall(self, vehicle_seconds: float) -> float:
-        """Wall seconds for a span of vehicle time."""
-        return vehicle_seconds / self.speedup
-
-
-@dataclass
-class RunResult:
-    exit_code: int
-    reason: str
-    summary: dict[str, Any]
 
 
 class Supervisor:
@@ -366,7 +267,7 @@ class Supervisor:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._on_signal, sig)
-        self.run_dir.write_json("run.json", self._run_info())
+        self.run_dir.write_json("run.json", run_info(self.fleet, self.mission, self.altitude))
         exit_code, reason = 1, "not started"
         await self.control.start()
         try:
@@ -425,18 +326,6 @@ class Supervisor:
 
     def _on_signal_during_shutdown(self) -> None:
         self.say("gcs run: landing the fleet and flushing logs, please wait")
-
-    def _run_info(self) -> dict[str, Any]:
-        return {
-            "scenario": self.fleet.scenario,
-            "scenario_name": self.mission.name,
-            "speedup": self.fleet.speedup,
-            "setpoint_rate_hz": self.fleet.setpoint_rate_hz,
-            "takeoff_altitude_m": self.altitude,
-            "vehicles": [v.model_dump() for v in self.fleet.vehicles],
-            "uwb": self.fleet.uwb.model_dump() if self.fleet.uwb is not None else None,
-            "started": time.time(),
-        }
 
     async def _connect(self) -> None:
         fleet = self.fleet
@@ -1102,7 +991,9 @@ class Supervisor:
                     node, position, slot.first_three, slot.landing_sigma_m
                 )
                 self.positioning.set_anchor(node, self.network_solver.network.anchor_position(node))
-            self.run_dir.write_json("base_stations.json", self._stations_doc(out))
+            self.run_dir.write_json(
+                "base_stations.json", stations_doc(out, self.uavs, self.network_solver.network)
+            )
         for uav in out.land:
             slot = self.uavs[uav]
             if slot.first_three and slot.state is SlotState.GROUND:
@@ -1110,30 +1001,6 @@ class Supervisor:
             elif slot.state is SlotState.FLYING:
                 self._start_landing(slot, out.phase[uav].value, register=True)
         self._shape_setpoints()
-
-    def _stations_doc(self, out: TickOutput) -> list[dict[str, Any]]:
-        """Each station's registered position and, once a solve includes it, its solved
-        position, covariance (xx, xy, yy) m² and σ = √tr m."""
-        docs = []
-        for k, (uav, position) in enumerate(out.stations):
-            node = self.uavs[uav].entry.uwb_node
-            doc = {
-                "order": k,
-                "sysid": self.uavs[uav].sysid,
-                "uwb_node": node,
-                "position": [round(position[0], 3), round(position[1], 3)],
-            }
-            solved = self.network_solver.network.station(node)
-            if solved is not None:
-                doc |= {
-                    "solved": [round(float(c), 3) for c in solved["position"]],
-                    "cov": [round(c, 6) for c in solved["cov"]],
-                    "sigma_m": round(solved["sigma_m"], 4),
-                    "fixed": solved["fixed"],
-                    "anchor_moved": solved["used"],
-                }
-            docs.append(doc)
-        return docs
 
     # ----- the network solve (gcs.network_service) -------------------------------------------
     def _on_network_solution(self, solution: LiveSolution, seconds: float) -> None:
@@ -1172,21 +1039,6 @@ class Supervisor:
 
     def _on_network_error(self, exc: BaseException) -> None:
         self.log_event("gcs", "network_solve_failed", None, error=repr(exc))
-
-    def _network_doc(self) -> dict[str, Any]:
-        """summary.json's ``network``: the final solve, per station registered vs solved."""
-        net = self.network_solver.network
-        final = net.solution
-        return {
-            "solves": net.solves,
-            "failures": self.network_solver.failures,
-            "solve_ms": _percentiles(self.network_solver.solve_times_s),
-            "prior_sigma_m": net.prior_sigma_m,
-            "frames": net.ranges.frames,
-            "samples": net.ranges.samples,
-            "final": final.event() if final is not None else None,
-            "stations": self._stations_doc(self.output) if self.output is not None else [],
-        }
 
     def _record(self, t: float) -> None:
         pos = np.array([s.position for s in self.uavs], dtype=np.float32)
@@ -1371,7 +1223,7 @@ class Supervisor:
             self.log_event("gcs", "land_all", None, results={str(k): v for k, v in results.items()})
             await self._disarm_grounded()
         await self.network_solver.finish(FINAL_SOLVE_S)
-        summary = self._summary(exit_code, reason, results)
+        summary = run_summary(self, exit_code, reason, results)
         if exit_code == 0 and summary["collisions"]:
             # A deployment that touched a wall or another UAV is no success, cover or not.
             exit_code = 1
@@ -1384,7 +1236,10 @@ class Supervisor:
             self.log_event("gcs", "collisions", None, count=summary["collisions"])
         self.run_dir.write_json("summary.json", summary)
         if self.output is not None:
-            self.run_dir.write_json("base_stations.json", self._stations_doc(self.output))
+            self.run_dir.write_json(
+                "base_stations.json",
+                stations_doc(self.output, self.uavs, self.network_solver.network),
+            )
         if self._traj_t:
             self.run_dir.write_trajectory(
                 np.array(self._traj_t),
@@ -1419,122 +1274,3 @@ class Supervisor:
         for result in await asyncio.gather(*pending, return_exceptions=True):
             if isinstance(result, Exception):
                 self.log_event("gcs", "disarm_failed", None, error=str(result))
-
-    def _response_doc(self, slot: Slot) -> dict[str, float] | None:
-        fit = None if self.response is None or slot.uav is None else self.response.fit(slot.uav)
-        if fit is None:
-            return None
-        return {
-            "lag_s": round(fit.lag_s, 2),
-            "delay_s": round(fit.delay_s, 2),
-            "time_constant_s": round(fit.time_constant_s, 2),
-            "rms_m_s": round(fit.rms_m_s, 3),
-        }
-
-    def _summary(self, exit_code: int, reason: str, land_results: dict[int, str]) -> dict[str, Any]:
-        wall = time.monotonic() - self.wall_start
-        out = self.output
-        stations = (
-            np.array([p for _, p in out.stations]).reshape(-1, 2) if out else np.zeros((0, 2))
-        )
-        cover = rundir.cover_metrics(self.world, stations, self.mission.law.relay_distance_m)
-        deployed_at = (
-            None
-            if out is None or out.cover_time is None or self.deploy_start is None
-            else self.deploy_start + out.cover_time
-        )
-        flight: dict[str, Any] = {
-            "uav_contacts": 0,
-            "boundary_exits": 0,
-            "min_uav_separation_m": None,
-            "min_obstacle_clearance_m": None,
-        }
-        if self._traj_pos:
-            flight = rundir.flight_metrics(
-                self.world, np.stack(self._traj_pos), self.mission.vehicle.body_radius_m
-            )
-        cover_time = out.cover_time if out else None
-        reached = cover["los3_fraction"] == 1.0 and cover["localizable"]
-        t_end = self._engine_time()
-        phases = list(out.phase) if out else []
-        vehicles = []
-        for slot in self.slots:
-            v = slot.vehicle
-            tel = v.telemetry if v is not None else None
-            vehicles.append(
-                {
-                    "sysid": slot.sysid,
-                    "uav": slot.uav,
-                    "state": slot.state.value,
-                    "phase": phases[slot.uav].value if slot.uav is not None and phases else None,
-                    "flavor": v.flavor if v else None,
-                    "armed": tel.armed if tel else None,
-                    "mode": tel.mode if tel else None,
-                    "landed_state": tel.landed_state_name if tel else None,
-                    "position": [round(float(c), 3) for c in slot.position],
-                    "land_all": land_results.get(slot.sysid),
-                    "velocity_response": self._response_doc(slot),
-                }
-            )
-        late = 1.0 - self.slots_on_time / self.slots_scheduled if self.slots_scheduled else 0.0
-        summary = {
-            "scenario": self.mission.name,
-            "seed": None,  # a live run has none; gcs simulate's key, for the same schema
-            "sensing": "+".join(sorted(self.scan_sources)) or None,
-            "scans_by_source": dict(sorted(self.scan_sources.items())),
-            "los3_fraction": cover["los3_fraction"],
-            "localizable": cover["localizable"],
-            "completion_time_s": round(cover_time, 2)
-            if cover_time is not None and reached
-            else None,
-            "gcs_cover_time_s": round(cover_time, 2) if cover_time is not None else None,
-            "settled_time_s": round(self.settled_at, 2) if self.settled_at is not None else None,
-            "base_stations": len(stations),
-            "uavs": len(self.uavs),
-            "spares_parked": int(sum(p is Phase.PARKED for p in phases)),
-            "short_of_vehicles": bool(out.short_of_vehicles) if out else False,
-            "collisions": self.statustext_collisions + int(flight["uav_contacts"]),
-            "wall_collisions_reported": self.statustext_collisions,
-            "uav_contacts": flight["uav_contacts"],
-            "boundary_exits": flight["boundary_exits"],
-            "min_uav_separation_m": flight["min_uav_separation_m"],
-            "min_obstacle_clearance_m": flight["min_obstacle_clearance_m"],
-            "uncovered_cells": cover["uncovered_cells"],
-            "belief_cover_fraction": round(out.belief_cover, 4) if out else None,
-            "relay_edges": cover["relay_edges"],
-            # gcs simulate's truth-side keys: a live GCS cannot know them (gcs demo scores
-            # the registered stations against the simulator afterwards: summary "truth").
-            "nav_drift": None,
-            "registered_station_rmse_m": None,
-            "registered_station_max_error_m": None,
-            "simulated_time_s": round(t_end, 2),
-            "wall_time_s": round(wall, 3),
-            "realtime_factor": round(self.clock.now() / wall, 2) if wall > 0 else None,
-            "commands_sent": self.counters["commands_sent"],
-            "commands_failed": self.counters["commands_failed"],
-            "command_attempts": self.counters["command_attempts"],
-            "late_ticks_fraction": round(late, 4),
-            "assumed_lag_s": self.fleet.response_lag_s,
-            "law_ticks": self.ticks,
-            "max_engine_step_s": round(self.max_step_s, 4),
-            "engine_step_ms": _percentiles(self.step_times),
-            "tick_latency_ms": _percentiles(self.tick_times),
-            "tick_period_ms": round(1000 * self.clock.wall(1.0 / self.fleet.setpoint_rate_hz), 2),
-            "exit_code": exit_code,
-            "exit_reason": reason,
-            "vehicles_lost": sum(s.state is SlotState.LOST for s in self.slots),
-            "vehicles_failed": sum(s.state is SlotState.FAILED for s in self.slots),
-            "vehicles_absent": sum(s.state is SlotState.ABSENT for s in self.slots),
-            "vehicles": vehicles,
-            "tags": rundir.tag_errors(self.world, self.run_dir.path / "tags.jsonl", deployed_at),
-            "positioning": {
-                "frames": self.positioning.frames,
-                "ranges_applied": self.positioning.ranges_used,
-                "tracker_restarts": self.positioning.restarts,
-            },
-            "network": self._network_doc(),
-            "aiding": self.aiding.summary() if self.aiding is not None else None,
-            "uwb": self.uwb.stats if self.uwb is not None else None,
-            "links": self.net.stats() if self.net is not None else None,
-        }
-        return summary
