@@ -5,6 +5,9 @@ that are imported from ``gcs.mission``.
 """
 
 from ..scans import resample_scan  # imported from here by tests/run/test_units.py
+from .law_loop import IDLE_GRACE_S, PHASE_CODE
+from .lifecycle import LAND_ATTEMPTS, PREFLIGHT_REPORT_S
+from .setpoints import ALTITUDE_GAIN, RESPONSE_EVERY
 from .slots import (
     AIRBORNE_STATES,
     CONTROL_MODES,
@@ -16,20 +19,8 @@ from .slots import (
     Slot,
     SlotState,
 )
-from .supervisor import (
-    ALTITUDE_GAIN,
-    FINAL_SOLVE_S,
-    HEALTH_PERIOD_S,
-    IDLE_GRACE_S,
-    LAND_ATTEMPTS,
-    LAND_MODES,
-    MODE_GRACE_S,
-    PHASE_CODE,
-    PHASE_NAMES,
-    PREFLIGHT_REPORT_S,
-    RESPONSE_EVERY,
-    Supervisor,
-)
+from .supervisor import FINAL_SOLVE_S, PHASE_NAMES, Supervisor
+from .watch import HEALTH_PERIOD_S, LAND_MODES, MODE_GRACE_S
 
 __all__ = [
     "AIRBORNE_STATES",
