@@ -85,7 +85,7 @@ class OperatorControl:
         return True
 
     def _status(self) -> dict[str, Any]:
-        phases = list(self.output.phase) if self.output is not None else []
+        phases = list(self.output.phase) if self.output is not None else []  # none yet: launch
         return {
             "paused": self.paused_since is not None,
             "engine_t": round(self._engine_time(), 3),
@@ -94,7 +94,7 @@ class OperatorControl:
                     "sysid": s.sysid,
                     "state": s.state.value,
                     "phase": phases[s.uav].value
-                    if phases is not None and s.uav is not None
+                    if s.uav is not None and s.uav < len(phases)
                     else None,
                     "speed_m_s": round(float(np.hypot(*s.velocity[:2])), 3),
                 }

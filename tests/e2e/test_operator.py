@@ -57,6 +57,10 @@ def test_pause_resume_land_one_and_abort(tmp_path: Path) -> None:
         wait_for(lambda: (run / "control.json").exists(), 60, "the control channel")
         code, reply, _ = control(run, "pause")
         assert code == 1 and reply["reason"] == "the deployment has not started", reply
+        # Status during the launch, before the engine's first answer: every vehicle, no phase.
+        gcs.wait_event(lambda e: e["event"] == "engine_created", 300, "the engine")
+        early = status(run)
+        assert len(early["vehicles"]) == 8, early
         gcs.wait_event(lambda e: e["event"] == "deployment_start", 300, "the deployment")
         wait_for(
             lambda: any(v["speed_m_s"] > 0.5 for v in flying(status(run))), 60, "a vehicle moving"
