@@ -70,9 +70,13 @@ class AidingParams:
     gate_short: float = 4.0  # and y ≥ −g_short √S
     reinflate_after: int = 25  # consecutive gated hinted-LOS ranges before P is inflated
     reinflate_m: float = 0.5
+    # Ranges beyond the cover's LOS range r_uwb are not fused: the deployment never relies on
+    # them, and in a building a long link is the likeliest to be NLOS the hint missed (paper
+    # seed 9, drift on: 19–33 m hinted-LOS ranges moved a vehicle 1.2 m off before it landed).
+    max_range_m: float = 15.0
 
 
-USED, NLOS, GATED, DEGENERATE = "used", "nlos", "gated", "degenerate"
+USED, NLOS, GATED, DEGENERATE, FAR = "used", "nlos", "gated", "degenerate", "far"
 
 
 class AidedPosition:
@@ -87,7 +91,7 @@ class AidedPosition:
         self.speed_m_s = 0.0
         self.time_s: float | None = None
         self.gated_in_row = 0
-        self.counts = {USED: 0, NLOS: 0, GATED: 0, DEGENERATE: 0}
+        self.counts = {USED: 0, NLOS: 0, GATED: 0, DEGENERATE: 0, FAR: 0}
 
     # ----- predict -----------------------------------------------------------------------------
     def predict(
@@ -129,6 +133,9 @@ class AidedPosition:
             self.counts[NLOS] += 1
             return NLOS
         par = self.params
+        if range_m > par.max_range_m:
+            self.counts[FAR] += 1
+            return FAR
         rho2 = range_m * range_m - dz_m * dz_m
         px = o[0] + self.b[0] - float(anchor_xy[0])
         py = o[1] + self.b[1] - float(anchor_xy[1])
