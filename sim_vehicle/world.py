@@ -82,6 +82,36 @@ class ObstacleSpec(_Strict):
         return list(self.polygon)
 
 
+class HazardSpec(_Strict):
+    """A hazard zone (fire, collapse) declared no-go at a time: the ground station is told of it
+    then (``DeploymentEngine.declare_hazard``), never before; docs/deployment.md."""
+
+    name: str | None = Field(None, description="Label, for the reader.")
+    at_s: float = Field(ge=0, description="Simulated time the hazard is declared, s.")
+    polygon: list[Point] | None = Field(None, description="Vertices in m, either winding.")
+    rect: tuple[float, float, float, float] | None = Field(
+        None, description="Rectangle [x_min, y_min, x_max, y_max] in m."
+    )
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> HazardSpec:
+        if (self.polygon is None) == (self.rect is None):
+            raise ValueError("give exactly one of 'polygon' or 'rect'")
+        if self.rect is not None:
+            x0, y0, x1, y1 = self.rect
+            if not (x1 > x0 and y1 > y0):
+                raise ValueError(f"rect {list(self.rect)} needs x_max > x_min and y_max > y_min")
+        elif len(self.polygon) < 3:
+            raise ValueError(f"polygon needs at least 3 vertices, got {len(self.polygon)}")
+        return self
+
+    def vertices(self) -> list[Point]:
+        if self.rect is not None:
+            x0, y0, x1, y1 = self.rect
+            return [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+        return list(self.polygon)
+
+
 class StartBoxSpec(_Strict):
     """Axis-aligned box where the UAVs enter; the first three base stations land in it."""
 
@@ -208,6 +238,11 @@ class ScenarioSpec(_Strict):
     sensor: SensorSpec = Field(default_factory=SensorSpec)
     uwb: UwbSpec = Field(default_factory=UwbSpec)
     tags: list[TagSpec] = Field(default_factory=list, description="Firefighter tags.")
+    hazards: list[HazardSpec] = Field(
+        default_factory=list,
+        description="Hazard zones declared during the run (simulation only: the ground station "
+        "learns of each at its time).",
+    )
     law: dict[str, Any] = Field(
         default_factory=dict, description="Ground-station law parameters; validated by gcs."
     )
