@@ -31,9 +31,10 @@ from scipy.optimize import linear_sum_assignment
 
 from . import kernels, law
 from .belief import BeliefMap, PathGraph
+from .hazard import HazardZones, hazard_outline
 from .landing import REQUIRED_VIEWS, Site, SiteStatus, StationPlanner
 from .phases import AIRBORNE, CODE, FLYING, GOAL_SEEKING, Phase, in_phases
-from .repair import HOME_BOUND, StationRepair
+from .repair import HOME_BOUND, LOCATED, StationRepair
 from .scenario import Mission
 from .visibility import DiscStencil
 
@@ -262,6 +263,13 @@ class DeploymentEngine(StationRepair):
         self._base_short = False  # fewer than three surveyed stations: see _replace_base
         self._new_support = False  # a station registered since the last plan started
         self._lost_since: dict[int, float] = {}  # UAV → when it was lost
+        # Hazard zones (declare_hazard): cells in one need no cover (the planner's excluded),
+        # cells within the path clearance of one are no path and no site.
+        self.hazards = HazardZones()
+        self._hazard_blocked = np.zeros(self.belief.shape, dtype=bool)
+        self._refield_pending = False  # goal fields to trace again on the new graph
+        self._open_floor = np.zeros(self.belief.shape, dtype=bool)  # traversable, hazards aside
+        self._exit_field: tuple[PathGraph | None, np.ndarray] | None = None  # out of hazards
 
     # ----- setup -----------------------------------------------------------------------------
     def _choose_first_three(self, positions: np.ndarray) -> list[int]:
@@ -365,6 +373,94 @@ class DeploymentEngine(StationRepair):
             # Told to land but never confirmed: no station, and later ones may rely on it.
             self._retire([uav], t, "lost before landing confirmed")
 
+    def declare_hazard(self, polygon: np.ndarray | list, t: float) -> list[int]:
+        """A hazard zone, the polygon (K, 2) in m, declared at ``t``: no-go from now on.
+
+        Its cells need no cover and hold no site; cells within the path clearance of it are
+        no path (a plan under way is dropped and made again, every goal field traced again);
+        its boundary is an obstacle point of every vehicle outside it, and vehicles inside
+        leave by the shortest way (:meth:`step`). Sites planned in it are given up, spares
+        bound for a home slot in it are sent home again, and stations in it are lost: retired
+        (reason "hazard"), so the repair covers the rest. Returns the UAVs of those stations.
+        """
+        polygon = self.hazards.add(polygon, t)
+        centres = self.belief.centres()
+        self.planner.excluded = self.hazards.mask(centres)
+        self._hazard_blocked = self.hazards.mask(centres, self.clearance)
+        # No explorer is drawn into it to sense it (eq. 10 pulls towards γ < C0).
+        c0 = self.params.coverage.C0
+        self.belief.coverage[self.planner.excluded] = np.maximum(
+            self.belief.coverage[self.planner.excluded], c0
+        )
+        if self._planning is not None:  # its candidates and fields predate the hazard
+            self._planning.close()
+            self._planning = None
+            for site in [s for s in self.planner.sites if s.status is SiteStatus.PLANNED]:
+                if site.uav is None:
+                    self.planner.remove_site(site)
+            self._needs_plan = True
+        for uav in range(self.n):
+            site = self.site_of[uav]
+            if site is not None and site.status is SiteStatus.PLANNED:
+                if self.hazards.within(site.position, self.clearance)[0]:
+                    self.log(t, "site_in_hazard", uav, site=site.index)
+                    self._release_site(uav)
+                    self._enter(uav, Phase.EXPLORE)
+                    self._regained_spare = True  # sent home if no plan needs it
+            elif (
+                self.phase[uav] is Phase.RETURN
+                and self.hazards.within(self.goal[uav], self.clearance)[0]
+            ):
+                self.goal[uav] = np.nan
+                self.fields.drop(uav)
+                self._enter(uav, Phase.EXPLORE)
+                self._regained_spare = True  # a slot out of the hazard at the next tick
+        lost = [
+            uav
+            for uav, site in enumerate(self.site_of)
+            if site is not None
+            and site.status in (*LOCATED, SiteStatus.UNLOCATED)
+            and self.hazards.contains(site.position)[0]
+        ]
+        self.log(
+            t, "hazard_declared", polygon=[_floats(p) for p in hazard_outline(polygon)],
+            area_m2=round(float(polygon.area), 2), stations_lost=len(lost),
+        )  # fmt: skip
+        if lost:
+            self.retire_stations(lost, t, "hazard")
+        # The next tick refreshes: a graph without the hazard, and goal fields on it.
+        self._refresh_version = -1
+        self._last_refresh = -math.inf
+        self._refield_pending = True
+        return lost
+
+    def _exit_velocity(self, positions: np.ndarray) -> np.ndarray:
+        """At v_max along the shortest path out of the hazards: down the distance field to the
+        floor outside them, on the map as it would be without them (a wall may stand between
+        a vehicle and the nearest boundary point). Where that field does not reach (a vehicle
+        off the traversable floor), straight at the nearest point out."""
+        if self._exit_field is None or self._exit_field[0] is not self._graph:
+            open_graph = PathGraph(self._open_floor, self.belief.resolution)
+            outside = self._open_floor & ~self._hazard_blocked
+            self._exit_field = (self._graph, open_graph.distance(outside)[None].astype(np.float32))
+        steps = max(1, round(LOOKAHEAD_M / self.belief.resolution))
+        aim, path = self.belief.descent_waypoints(
+            self._exit_field[1], np.zeros(len(positions), np.intp), positions, steps
+        )
+        straight = self.hazards.exits(positions, self.params.braking.obstacle_clearance_m)
+        stuck = ~np.isfinite(path) | (np.hypot(*(aim - positions).T) < 1e-6)
+        aim[stuck] = straight[stuck]
+        way = aim - positions
+        norm = np.maximum(np.hypot(way[:, 0], way[:, 1]), 1e-9)
+        return way * (self.v_max / norm)[:, None]
+
+    def _refield(self) -> None:
+        """Every goal field traced again on the current graph (a hazard changed it)."""
+        uavs = [uav for uav in range(self.n) if self.fields.has(uav)]
+        if uavs:
+            for uav, to_goal in zip(uavs, self._fields_to(self.goal[uavs]), strict=True):
+                self.fields.set(uav, to_goal)
+
     # ----- the tick --------------------------------------------------------------------------
     def step(self, t: float, positions: np.ndarray, velocities: np.ndarray, dt: float) -> Commands:
         """One tick of the law at time ``t`` for horizontal ``positions`` and ``velocities``."""
@@ -403,6 +499,11 @@ class DeploymentEngine(StationRepair):
         if seeking.any():
             goal[seeking] = self._goal_velocity(airborne[seeking], positions)
         flying = _FLYING[self.code[airborne]]
+        if self.hazards:
+            # Caught inside at its declaration: out by the shortest way, whatever the phase.
+            evacuating = flying & self.hazards.contains(positions[airborne])
+            if evacuating.any():
+                goal[evacuating] = self._exit_velocity(positions[airborne[evacuating]])
         # On the final approach to a site by a wall, wall repulsion would hold a UAV off it;
         # the braking filter alone keeps it clear of the wall there.
         arriving = seeking & (
@@ -413,6 +514,14 @@ class DeploymentEngine(StationRepair):
         ghosts = self._recently_lost(t)
         near = np.concatenate([airborne, ghosts])
         unsteered = np.zeros(len(ghosts), dtype=bool)
+        own = np.concatenate([np.ones(len(airborne), bool), unsteered])
+        points, valid = self.obstacle_points[near], self.obstacle_valid[near] & own[:, None]
+        if self.hazards:
+            # The nearest hazard boundary point is one more obstacle point: the braking filter
+            # keeps a vehicle outside from closing on it (not one inside: it is leaving).
+            foot, inside = self.hazards.nearest(positions[near])
+            points = np.concatenate([points, foot[:, None]], axis=1)
+            valid = np.concatenate([valid, (own & ~inside)[:, None]], axis=1)
         # Half the acceleration for the goal, half kept for the braking filter's corrections;
         # the braking filter comes last, so nothing added after it can bring two UAVs closer
         # than they can brake.
@@ -421,9 +530,8 @@ class DeploymentEngine(StationRepair):
             velocities[near],
             np.concatenate([goal, np.zeros((len(ghosts), 2))]),
             np.concatenate([flying, unsteered]),
-            self.obstacle_points[near],
-            self.obstacle_valid[near]
-            & np.concatenate([np.ones(len(airborne), bool), unsteered])[:, None],
+            points,
+            valid,
             np.concatenate([~arriving, unsteered]),
             p.repulsion,
             p.alignment,
@@ -639,7 +747,8 @@ class DeploymentEngine(StationRepair):
         if b.version != self._refresh_version or self._graph is None:
             self._refresh_version = b.version
             distance = b.wall_distance()
-            traversable = b.traversable(self.clearance, distance)
+            self._open_floor = b.traversable(self.clearance, distance)
+            traversable = self._open_floor & ~self._hazard_blocked
             self._landable = traversable & (distance >= self._site_clearance)
             self._cramped = traversable & (distance >= self._tight_clearance)
             # Late scans mostly refine walls already known: rebuild only what they change.
@@ -649,6 +758,9 @@ class DeploymentEngine(StationRepair):
                 # against the braking filter's wall clearance.
                 cost = 1.0 + WALL_COST * np.clip(1.0 - distance / WALL_COST_RANGE_M, 0.0, 1.0)
                 self._graph = PathGraph(traversable, b.resolution, cost)
+        if self._refield_pending:
+            self._refield_pending = False
+            self._refield()
         self._unstick(t, positions)
         if self.exploration_done and not (self.code == CODE[Phase.EXPLORE]).any():
             self._plan(t, positions, self._reachable_cache)
@@ -981,7 +1093,7 @@ class DeploymentEngine(StationRepair):
         """Share of clear cells (known free, never seen occupied) the registered stations see
         ≥ 3 times (belief only): what the plan view shows as covered."""
         count = self.planner.count((SiteStatus.REGISTERED,))
-        free = self.belief.known_free & ~self.belief.occupied
+        free = self.belief.known_free & ~self.belief.occupied & ~self.planner.excluded
         return float((count[free] >= REQUIRED_VIEWS).mean()) if free.any() else 0.0
 
     @property

@@ -95,6 +95,8 @@ class StationPlanner:
             raise ValueError("belief map padding is smaller than the UWB stencil")
         self.lattice_step = max(1, round(candidate_spacing_m / belief.resolution))
         self.sites: list[Site] = []
+        # Cells that need no cover: a declared hazard's (DeploymentEngine.declare_hazard).
+        self.excluded = np.zeros(belief.shape, dtype=bool)
         # Cells the last plan left short of 3-LOS only for want of vehicles (it stopped at
         # max_sites with a gaining site left): the fleet, not the floor, limits the cover.
         self.short_of_vehicles_cells = 0
@@ -213,8 +215,10 @@ class StationPlanner:
                 s.flat, s.core = flat, core
 
     def demand(self, count: np.ndarray) -> np.ndarray:
-        """1 on cells sight can reach that fewer than three stations see, else 0."""
-        return (self.belief.coverable() & (count < REQUIRED_VIEWS)).astype(np.int8)
+        """1 on cells sight can reach that fewer than three stations see (outside any
+        hazard), else 0."""
+        wanted = self.belief.coverable() & ~self.excluded
+        return (wanted & (count < REQUIRED_VIEWS)).astype(np.int8)
 
     # ----- planning --------------------------------------------------------------------------
     def _lattice(self, allowed: np.ndarray, crowded: np.ndarray, step: int) -> np.ndarray:

@@ -121,7 +121,7 @@ def shortfall(planner: StationPlanner, allowed: np.ndarray, cramped: np.ndarray)
     The plan runs to the end at once and is undone: call it when the run is over.
     """
     served = (SiteStatus.REGISTERED,)
-    free = planner.belief.known_free
+    free = planner.belief.known_free & ~planner.excluded
     missing = free & (planner.count(served) < REQUIRED_VIEWS)
     if not missing.any():
         return {"cells_uncovered": 0, "stations_needed": 0, "cells_unreachable": 0}
