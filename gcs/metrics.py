@@ -6,6 +6,7 @@ Only evaluation and the simulator look at ground truth; the live law never does.
 from __future__ import annotations
 
 import numpy as np
+import shapely
 from scipy.spatial import cKDTree
 
 from sim_vehicle.world import World
@@ -60,11 +61,20 @@ def relay_edges(world: World, stations: np.ndarray, distance: float) -> list[tup
     return [(int(a), int(b)) for a, b in pairs[ok]]
 
 
-def cover_summary(world: World, stations: np.ndarray) -> dict[str, object]:
-    """los3_fraction and localizable for stations (K, 2) in landing order."""
+def cover_summary(
+    world: World, stations: np.ndarray, excluded: shapely.Geometry | None = None
+) -> dict[str, object]:
+    """los3_fraction and localizable for stations (K, 2) in landing order.
+
+    ``excluded``: cells whose centre lies in it (declared hazards) need no cover and are not
+    counted.
+    """
     radius = world.spec.uwb.los_range_m
     counts = los_counts(world, stations, radius)
     free = counts >= 0
+    if excluded is not None:
+        centres = world.grid().centers
+        free &= ~shapely.intersects_xy(excluded, centres[..., 0], centres[..., 1])
     views = localisable_chain(world, stations, radius)
     return {
         "los3_fraction": float((counts[free] >= REQUIRED_VIEWS).mean()),

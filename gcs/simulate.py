@@ -25,6 +25,12 @@ fused position, and its covariance goes with it as that anchor's uncertainty.
 Faults (:class:`Faults`, off by default): base stations retired at a time or once deployed,
 and vehicles lost at random times (they land where they are and never answer again). They are
 drawn from a random generator of their own, so a run without faults is unchanged.
+
+Hazard zones (the scenario's ``hazards``, ``gcs simulate --hazard``): each is declared to the
+engine at its time (``DeploymentEngine.declare_hazard``), as an operator would; the simulator
+counts incursions on the truth (a flying vehicle entering a hazard after it had been outside
+since the declaration; vehicles caught inside leave, which is no incursion) and scores the
+cover on the floor outside the hazards.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from sim_vehicle.world import World, wedge_minima
 
 from . import metrics, repair
 from .deployment import AIRBORNE, DeploymentEngine, Phase, in_phases, warm_up
+from .hazard import HazardZones
 from .positioning.aided import MODULE_HEIGHT_M, AidedPosition
 from .scans import sector_map
 from .scenario import Mission, mission_of
@@ -193,6 +200,8 @@ def simulate(
     )
     retire_pending = faults.retire_stations > 0
     struck = _FaultLog()
+    hazard_due = sorted(((h.at_s, h.vertices()) for h in spec.hazards), key=lambda h: h[0])
+    hazards = _HazardLog(n)
     while t < spec.time_limit_s:
         step += 1
         t = step * DT
@@ -217,6 +226,9 @@ def simulate(
             engine.retire_stations(chosen, t, "injected")
             struck.retired += chosen
             struck.times.append(t)
+        while hazard_due and hazard_due[0][0] <= t:
+            _, vertices = hazard_due.pop(0)
+            hazards.declare(vertices, t, pos, engine)
         airborne = _AIRBORNE[engine.code] & ~confirmed
         known = pos[:, :2] + nav.error  # what the vehicles report: their own estimates
         known_vel = nav.to_estimate(vel[:, :2]) if nav.active else vel[:, :2]
@@ -265,6 +277,8 @@ def simulate(
         now_outside = flying & ~inside
         boundary_exits += int(np.count_nonzero(now_outside & ~outside))
         outside = now_outside
+        if hazards.zones:
+            hazards.track(t, pos, flying)
         idx = np.nonzero(flying)[0]
         if len(idx) > 1:
             least, touching = close_pairs(pos, idx, 2 * body)
@@ -293,14 +307,16 @@ def simulate(
             progress(t, spec.time_limit_s)
         if engine.cover_time is not None and cover_time is None:
             cover_time = engine.cover_time
-        if (engine.settled or engine.out_of_vehicles) and not retire_pending and not loss_times:
+        pending = retire_pending or loss_times or hazard_due
+        if (engine.settled or engine.out_of_vehicles) and not pending:
             break
     snapshots.append(_snapshot(t, pos, engine))
     wall = time.perf_counter() - wall_start
     registered = np.array([s.position for s in engine.stations]).reshape(-1, 2)
     # Scored where the stations truly are (a landed vehicle does not move).
     stations = np.array([pos[s.uav, :2] for s in engine.stations]).reshape(-1, 2)
-    cover = metrics.cover_summary(world, stations)
+    # The cover objective is the floor outside the hazards declared.
+    cover = metrics.cover_summary(world, stations, hazards.zones.union if hazards.zones else None)
     station_error = np.linalg.norm(registered - stations, axis=1)
     reached = cover["los3_fraction"] == 1.0 and cover["localizable"]
     summary: dict[str, object] = {
@@ -335,6 +351,8 @@ def simulate(
     }
     if faults.active:
         summary.update(_fault_summary(engine, struck, cover, t))
+    if spec.hazards:
+        summary.update(hazards.summary(world, stations, engine.cover_time))
     return SimulationResult(
         summary, stations, snapshots, np.array(trajectory), engine, registered_stations=registered
     )
@@ -483,6 +501,77 @@ def _fault_summary(
         "repair_stations": sum(s.index in engine.repair_sites for s in engine.stations),
         "not_restored_reason": reason,
     }
+
+
+class _HazardLog:
+    """Hazards declared to the engine, and what the vehicles did about them, on the truth."""
+
+    def __init__(self, n: int) -> None:
+        self.zones = HazardZones()
+        self.escaped = np.ones(n, dtype=bool)  # outside every hazard since it was declared
+        self.inside = np.zeros(n, dtype=bool)  # at the last tick
+        self.was_caught = np.zeros(n, dtype=bool)  # inside a hazard when it was declared
+        self.incursions = 0
+        self.caught = 0  # flying vehicles inside a hazard when it was declared
+        self.evacuated_after_s: float | None = None  # the last of them out, after declaration
+        self.stations_lost: list[int] = []
+        # Closest a flying vehicle outside at declaration came to a hazard, m.
+        self.min_clearance = math.inf
+
+    def declare(self, vertices: list, t: float, pos: np.ndarray, engine: DeploymentEngine) -> None:
+        polygon = self.zones.add(vertices, t)
+        caught = shapely.intersects_xy(polygon, pos[:, 0], pos[:, 1])
+        self.escaped &= ~caught  # leaving is no incursion
+        self.was_caught |= caught
+        self.inside |= caught
+        self.caught += int(np.count_nonzero(caught & (pos[:, 2] > 0.0)))
+        if caught.any():
+            self.evacuated_after_s = None
+        self.stations_lost += engine.declare_hazard(vertices, t)
+
+    def track(self, t: float, pos: np.ndarray, flying: np.ndarray) -> None:
+        inside = self.zones.contains(pos[:, :2])
+        entered = flying & inside & ~self.inside & self.escaped
+        self.incursions += int(np.count_nonzero(entered))
+        evacuating = ~self.escaped & flying
+        self.escaped |= ~inside
+        if evacuating.any() and not (~self.escaped & flying).any():
+            self.evacuated_after_s = round(t - self.zones.declared_at_s[-1], 2)
+        self.inside = inside
+        out = flying & ~inside & ~self.was_caught  # evacuees leave right by the boundary
+        if out.any():
+            gap = shapely.distance(self.zones.union, shapely.points(pos[out, :2]))
+            self.min_clearance = min(self.min_clearance, float(gap.min()))
+
+    def summary(
+        self, world: World, stations: np.ndarray, cover_time: float | None
+    ) -> dict[str, object]:
+        union = self.zones.union if self.zones else shapely.Polygon()
+        grid = world.grid()
+        free = world.free_mask(grid)
+        centres = grid.centers[free]
+        hit = shapely.intersects_xy(union, centres[:, 0], centres[:, 1]) if self.zones else []
+        whole = metrics.cover_summary(world, stations)
+        last = max(self.zones.declared_at_s, default=None)
+        # From the last declaration to the cover complete again (0: it never broke).
+        after = None
+        if cover_time is not None and last is not None:
+            after = round(max(0.0, cover_time - last), 2)
+        return {
+            "hazards": len(self.zones.polygons),
+            "hazard_declared_at_s": min(self.zones.declared_at_s, default=None),
+            "hazard_floor_fraction": round(float(np.mean(hit)), 4) if self.zones else 0.0,
+            "hazard_incursions": self.incursions,
+            "hazard_vehicles_caught": self.caught,
+            "hazard_evacuated_after_s": self.evacuated_after_s,
+            "hazard_stations_lost": len(self.stations_lost),
+            "hazard_cover_after_s": after,
+            "hazard_min_clearance_m": (
+                round(self.min_clearance, 3) if math.isfinite(self.min_clearance) else None
+            ),
+            # The whole floor's, hazard cells included (los3_fraction leaves them out).
+            "los3_fraction_whole_floor": whole["los3_fraction"],
+        }
 
 
 def _snapshot(t: float, pos: np.ndarray, engine: DeploymentEngine) -> Snapshot:

@@ -79,6 +79,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="no vehicle is lost before this simulated time (default 0)",
     )
+    parser.add_argument(
+        "--hazard",
+        metavar="X0,Y0,X1,Y1@T",
+        type=_hazard,
+        action="append",
+        default=[],
+        help="declare the rectangle [X0, X1] × [Y0, Y1] (m) a hazard zone at T s of simulated "
+        "time (repeatable; added to the scenario's hazards)",
+    )
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
     parser.add_argument(
         "--out", metavar="DIR", type=Path, help="write figures (a sweep: table and plot) to DIR"
@@ -121,6 +130,19 @@ def _faults(args: argparse.Namespace):
     )
 
 
+def _hazard(text: str):
+    from sim_vehicle.world import HazardSpec
+
+    from .hazard import parse_rectangle
+
+    try:
+        vertices, t = parse_rectangle(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    (x0, y0), _, (x1, y1), _ = vertices
+    return HazardSpec(at_s=t, rect=(x0, y0, x1, y1), name=f"--hazard {text}")
+
+
 def _seed_range(text: str) -> list[int]:
     try:
         lo, _, hi = text.partition("-")
@@ -138,6 +160,12 @@ def _world(args: argparse.Namespace, ref: str):
         from .simulate import ideal_world
 
         world = ideal_world(world)
+    if getattr(args, "hazard", None):
+        from sim_vehicle.world import World
+
+        spec = world.spec
+        hazards = [*spec.hazards, *args.hazard]
+        world = World(spec.model_copy(update={"hazards": hazards}), world.label)
     return world
 
 
