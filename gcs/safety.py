@@ -11,7 +11,8 @@ a setpoint the ground station allows, plus each vehicle's own lag in following i
 (``gcs.response``: measured in flight, assumed ``lag_s`` until then).
 
 The floor's outline is a wall the GCS knows without sensing it: its nearest point is one more
-obstacle point of every UAV. A UAV the filter finds outside the outline (a lagging autopilot
+obstacle point of every UAV, and so is the nearest boundary point of every hazard zone declared
+(:meth:`SetpointSafety.declare_hazard`, for a UAV outside it: one inside is being steered out). A UAV the filter finds outside the outline (a lagging autopilot
 carried it through: PX4 SIH, docs/vehicle_response.md) is sent straight back in, its scan
 ignored: seen from outside, the wall it crossed would push it further out.
 
@@ -24,6 +25,7 @@ import numpy as np
 import shapely
 
 from . import law
+from .hazard import HazardZones
 from .scenario import Mission
 
 OBSTACLE_GROUPS = 8  # nearest obstacle point per 45° arc of each scan, as the law's
@@ -57,6 +59,11 @@ class SetpointSafety:
         self.hold_s = np.full(uavs, hold_s + lag_s)  # per UAV
         self.points = np.zeros((uavs, OBSTACLE_GROUPS, 2))
         self.valid = np.zeros((uavs, OBSTACLE_GROUPS), dtype=bool)
+        self.hazards = HazardZones()
+
+    def declare_hazard(self, polygon: np.ndarray | list, t: float) -> None:
+        """A hazard zone (K, 2) in m, declared at ``t`` (as to the engine): a wall from now on."""
+        self.hazards.add(polygon, t)
 
     def observe(self, uavs: np.ndarray, positions: np.ndarray, ranges: np.ndarray) -> None:
         """Fresh scans (M, sectors) in m, from ``uavs`` at ``positions`` (M, 2)."""
@@ -96,6 +103,10 @@ class SetpointSafety:
         outside = ~inside & steered
         points = np.concatenate([points, wall[:, None, :]], axis=1)
         valid = np.concatenate([valid & ~outside[:, None], inside[:, None]], axis=1)
+        if self.hazards:
+            foot, in_hazard = self.hazards.nearest(positions)
+            points = np.concatenate([points, foot[:, None, :]], axis=1)
+            valid = np.concatenate([valid, ~in_hazard[:, None]], axis=1)
         desired = law.push_pairs_apart(
             positions, np.asarray(desired, dtype=float), steered, self.braking, hold
         )

@@ -183,3 +183,27 @@ def test_simulate_command_declares_a_hazard(tmp_path):
     summary = json.loads(out.read_text())
     assert summary["hazard_declared_at_s"] == 10.0 and summary["hazard_incursions"] == 0
     assert summary["los3_fraction"] == 1.0
+
+
+def test_setpoint_safety_brakes_for_a_declared_hazard_and_lets_a_vehicle_inside_out():
+    from gcs import law
+    from gcs.safety import SetpointSafety
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")
+    hold = 0.25
+    b = mission.law.braking
+    safety = SetpointSafety(mission, 2, hold)
+    # UAV 0 heads east 2 m short of the hazard; UAV 1, inside it, heads east out of it.
+    positions = np.array([[10.0, 5.0], [15.0, 5.0]])
+    desired = np.array([[2.5, 0.0], [2.5, 0.0]])
+    steered = np.ones(2, dtype=bool)
+    free = safety.filter(np.arange(2), positions, desired, steered, desired)
+    np.testing.assert_allclose(free, desired)  # no hazard yet: nothing in the way
+    safety.declare_hazard(rectangle(12.0, 2.0, 16.0, 8.0), 10.0)
+    v = safety.filter(np.arange(2), positions, desired, steered, desired)
+    cap = float(
+        law.held_braking_curve(2.0 - b.obstacle_clearance_m, b.accel_m_s2, b.gain_per_s, hold)
+    )
+    assert v[0, 0] == pytest.approx(cap, abs=1e-6) and cap < 2.5
+    np.testing.assert_allclose(v[1], desired[1])
