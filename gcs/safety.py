@@ -12,9 +12,10 @@ a setpoint the ground station allows, plus each vehicle's own lag in following i
 
 The floor's outline is a wall the GCS knows without sensing it: its nearest point is one more
 obstacle point of every UAV, and so is the nearest boundary point of every hazard zone declared
-(:meth:`SetpointSafety.declare_hazard`, for a UAV outside it: one inside is being steered out). A UAV the filter finds outside the outline (a lagging autopilot
-carried it through: PX4 SIH, docs/vehicle_response.md) is sent straight back in, its scan
-ignored: seen from outside, the wall it crossed would push it further out.
+(:meth:`SetpointSafety.declare_hazard`; for a UAV outside it: one inside is being steered
+out). A UAV the filter finds outside the outline (a lagging autopilot carried it through: PX4
+SIH, docs/vehicle_response.md) is sent straight back in, its scan ignored: seen from outside,
+the wall it crossed would push it further out.
 
 No I/O and no clock here: arrays in, arrays out.
 """
