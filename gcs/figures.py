@@ -23,6 +23,10 @@ def _draw_floor(ax: plt.Axes, world: World) -> None:
     for poly in world.obstacles:
         ox, oy = poly.exterior.xy
         ax.fill(ox, oy, color="black")
+    for hazard in world.spec.hazards:  # drawn in every panel, labelled with when it is declared
+        hx, hy = np.array([*hazard.vertices(), hazard.vertices()[0]]).T
+        ax.fill(hx, hy, facecolor="none", edgecolor="tab:red", hatch="//", lw=1.0)
+        ax.text(hx.min(), hy.max(), f"hazard {hazard.at_s:g} s", color="tab:red", fontsize=6)
     x0, y0, x1, y1 = world.bounds
     ax.set_xlim(x0 - 1, x1 + 1)
     ax.set_ylim(y0 - 1, y1 + 1)
