@@ -18,7 +18,7 @@ import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -55,6 +55,8 @@ class TickInput:
     scan_localized: np.ndarray | None = None
     spares_home: bool = False  # the operator asked: explorers not needed go home now
     want_map: bool = False  # answer with a belief snapshot (gcs.layers)
+    # Hazard zones (K, 2) in m the operator declared since the last tick, declared at ``t``.
+    hazards: list[np.ndarray] = field(default_factory=list)
 
 
 @dataclass
@@ -91,6 +93,8 @@ class EngineWorker:
             e.on_regained(uav, inp.t)
         if inp.spares_home:
             e.request_spares_home()
+        for polygon in inp.hazards:
+            e.declare_hazard(polygon, inp.t)
         if len(inp.scan_uavs):
             e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
         cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)

@@ -270,6 +270,7 @@ class Supervisor:
         self._pending_landed: list[tuple[int, np.ndarray, float]] = []
         self._pending_lost: list[int] = []
         self._pending_regained: list[int] = []
+        self._pending_hazards: list[np.ndarray] = []  # declared by the operator, for the engine
         self._tasks: set[asyncio.Task] = set()
         self.counters = {"commands_sent": 0, "commands_failed": 0, "command_attempts": 0}
         self.scan_sources: dict[str, int] = {}  # scans the engine got, by telemetry source
@@ -809,6 +810,16 @@ class Supervisor:
         if command == "spares-home":
             self._spares_home_requested = True
             return {"ok": True}
+        if command == "hazard":
+            polygon = np.array(request["polygon"], dtype=float)
+            t = self._engine_time()
+            try:  # the setpoint filter keeps off it at once; the engine at its next tick
+                self.safety.declare_hazard(polygon, t)
+            except ValueError as exc:
+                return {"ok": False, "reason": str(exc)}
+            self._pending_hazards.append(polygon)
+            self.say(f"gcs run: hazard zone declared by the operator at t = {t:.1f} s")
+            return {"ok": True, "engine_t": round(t, 3)}
         targets = self.uavs if command == "land-all" else [self.by_sysid.get(request["sysid"])]
         if targets == [None]:
             return {"ok": False, "reason": f"no vehicle with sysid {request['sysid']}"}
@@ -1075,9 +1086,11 @@ class Supervisor:
             self._pending_regained,
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
             spares_home=self._spares_home_requested,
+            hazards=self._pending_hazards,
             want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
+        self._pending_hazards = []
         self._spares_home_requested = False
         return inp
 

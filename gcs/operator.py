@@ -1,11 +1,13 @@
-"""The operator's control channel of ``gcs run``: pause, resume, land, abort, spares home.
+"""The operator's control channel of ``gcs run``: pause, resume, land, abort, spares home,
+hazard zones.
 
 A running mission listens on 127.0.0.1 (an ephemeral port) and writes where, with a fresh
 token, to ``RUN_DIR/control.json`` (mode 0600: only who can read the run directory can
 command the fleet). ``gcs control RUN_DIR COMMAND [SYSID]`` is the client.
 
 Protocol: one JSON object per line each way. A request is
-``{"token": T, "command": C}`` plus ``"sysid": N`` for ``land``; the reply is
+``{"token": T, "command": C}`` plus ``"sysid": N`` for ``land`` and ``"polygon": [[x, y],
+…]`` (m, the scenario frame) for ``hazard``; the reply is
 ``{"ok": true, "command": C, ...}`` or ``{"ok": false, "command": C, "reason": R}``. Commands:
 
 =============  ===========================================================================
@@ -17,6 +19,7 @@ Protocol: one JSON object per line each way. A request is
 ``land-all``   land every airborne vehicle where it is; the run goes on (positioning)
 ``abort``      end the run: every airborne vehicle lands where it is (exit code 3)
 ``spares-home`` explorers not needed for a site now go to their home slots
+``hazard``     declare ``polygon`` a hazard zone, no-go from now on (docs/deployment.md)
 =============  ===========================================================================
 
 Every request, accepted or refused, is an ``operator`` event in ``events.jsonl``. A
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import secrets
 import socket
@@ -37,7 +41,7 @@ from typing import Any
 
 CONTROL_FILE = "control.json"
 MAX_REQUEST_BYTES = 4096
-COMMANDS = ("status", "pause", "resume", "land", "land-all", "abort", "spares-home")
+COMMANDS = ("status", "pause", "resume", "land", "land-all", "abort", "spares-home", "hazard")
 
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
@@ -106,6 +110,9 @@ class ControlChannel:
             sysid = request.get("sysid")
             if not isinstance(sysid, int) or isinstance(sysid, bool):
                 return self._logged(request, _refused(command, "land needs an integer sysid"))
+        if command == "hazard" and not _is_polygon(request.get("polygon")):
+            reason = "hazard needs a polygon [[x, y], ...] of at least 3 vertices, in m"
+            return self._logged(request, _refused(command, reason))
         try:
             reply = await self.handler(request)
         except Exception as exc:  # the channel must never take the mission down
@@ -128,12 +135,29 @@ class ControlChannel:
         await writer.drain()
 
 
+def _is_polygon(value: Any) -> bool:
+    """At least three [x, y] vertices of finite numbers."""
+
+    def number(v: Any) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+    return (
+        isinstance(value, list)
+        and len(value) >= 3
+        and all(isinstance(p, list) and len(p) == 2 and all(map(number, p)) for p in value)
+    )
+
+
 def _refused(command: Any, reason: str) -> dict[str, Any]:
     return {"ok": False, "command": command, "reason": reason}
 
 
 def send_command(
-    run_dir: Path, command: str, sysid: int | None = None, timeout: float = 5.0
+    run_dir: Path,
+    command: str,
+    sysid: int | None = None,
+    timeout: float = 5.0,
+    polygon: list[list[float]] | None = None,
 ) -> dict[str, Any]:
     """The client: one request to the mission running in ``run_dir``, its reply."""
     path = Path(run_dir) / CONTROL_FILE
@@ -144,6 +168,8 @@ def send_command(
     request: dict[str, Any] = {"token": where["token"], "command": command}
     if sysid is not None:
         request["sysid"] = sysid
+    if polygon is not None:
+        request["polygon"] = polygon
     try:
         with socket.create_connection((where["host"], where["port"]), timeout=timeout) as sock:
             sock.sendall(json.dumps(request).encode() + b"\n")

@@ -207,3 +207,82 @@ def test_setpoint_safety_brakes_for_a_declared_hazard_and_lets_a_vehicle_inside_
     )
     assert v[0, 0] == pytest.approx(cap, abs=1e-6) and cap < 2.5
     np.testing.assert_allclose(v[1], desired[1])
+
+
+def test_engine_worker_declares_the_operators_hazard_at_the_tick():
+    from gcs.engine_process import EngineWorker, TickInput
+
+    world = load_world("small")
+    start = world.start_positions(8, np.random.default_rng(1))
+    worker = EngineWorker(DeploymentEngine(mission_of(world), start))
+    empty = np.zeros(0, dtype=np.intp)
+    zero = np.zeros_like(start)
+
+    def tick(t: float, hazards: list[np.ndarray]) -> None:
+        ranges = np.zeros((0, world.spec.sensor.sectors))
+        inp = TickInput(t, 0.1, start, zero, empty, np.zeros((0, 2)), ranges, [], [], [])
+        inp.hazards = hazards
+        worker.tick(inp)
+
+    tick(0.1, [])
+    assert not worker.engine.hazards
+    tick(0.2, [np.array(rectangle(12.0, 2.0, 17.0, 10.0))])
+    assert worker.engine.hazards.declared_at_s == [0.2]
+    assert worker.engine.planner.excluded.any()
+
+
+def test_control_channel_passes_a_hazard_polygon_and_refuses_a_bad_one(tmp_path):
+    import asyncio
+
+    from gcs.operator import ControlChannel, send_command
+
+    seen: list[dict] = []
+
+    async def handler(request: dict) -> dict:
+        seen.append(request)
+        return {"ok": True}
+
+    async def main() -> tuple[dict, dict]:
+        channel = ControlChannel(tmp_path, handler, lambda **_: None)
+        await channel.start()
+        try:
+            square = [[12, 2], [17, 2], [17, 10], [12, 10]]
+            good = await asyncio.to_thread(send_command, tmp_path, "hazard", polygon=square)
+            bad = await asyncio.to_thread(send_command, tmp_path, "hazard", polygon=[[1, 2]])
+            return good, bad
+        finally:
+            await channel.close()
+
+    good, bad = asyncio.run(main())
+    assert good == {"command": "hazard", "ok": True}
+    assert seen[0]["polygon"] == [[12, 2], [17, 2], [17, 10], [12, 10]]
+    assert bad["ok"] is False and "at least 3 vertices" in bad["reason"] and len(seen) == 1
+
+
+def test_supervisor_declares_the_operators_hazard_to_the_filter_and_the_next_tick():
+    import asyncio
+    from types import SimpleNamespace
+
+    from gcs.mission import Supervisor
+    from gcs.safety import SetpointSafety
+    from gcs.scenario import load_scenario
+
+    _, mission = load_scenario("small")
+    said: list[str] = []
+    supervisor = SimpleNamespace(
+        deploy_start=0.0,
+        safety=SetpointSafety(mission, 2, 0.25),
+        _engine_time=lambda: 12.5,
+        _pending_hazards=[],
+        say=said.append,
+    )
+    square = [[12, 2], [17, 2], [17, 10], [12, 10]]
+    reply = asyncio.run(
+        Supervisor._on_operator(supervisor, {"command": "hazard", "polygon": square})
+    )
+    assert reply == {"ok": True, "engine_t": 12.5} and said
+    assert supervisor.safety.hazards.declared_at_s == [12.5]
+    np.testing.assert_array_equal(supervisor._pending_hazards[0], square)
+    flat = [[0, 0], [1, 1], [2, 2]]  # no area: refused, nothing declared
+    reply = asyncio.run(Supervisor._on_operator(supervisor, {"command": "hazard", "polygon": flat}))
+    assert reply["ok"] is False and len(supervisor._pending_hazards) == 1
