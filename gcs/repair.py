@@ -253,6 +253,7 @@ class StationRepair:
         explorers = np.nonzero(self.code == CODE[Phase.EXPLORE])[0]
         x, y = positions[explorers].T
         inside = explorers[(x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1)]
+        inside = inside[~self.hazards.within(positions[inside], self.clearance)]  # not in one
         if located >= 3 or inside.size == 0:
             self._base_short = located < 3  # none in the box yet: try again next tick
             return

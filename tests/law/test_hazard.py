@@ -141,6 +141,21 @@ def test_hazard_over_stations_retires_them_and_the_repair_covers_the_rest():
     _assert_nothing_in(engine, rect, 35.0)
 
 
+def test_hazard_over_planned_sites_gives_them_up_and_plans_again():
+    # Small seed 1, 12 UAVs: at 18 s three UAVs wait at their sites in this corner, to land at
+    # 24.7 s. The sites are given up, the UAVs leave, the cover is planned again outside.
+    rect = (15.5, 8.0, 20.0, 17.0)
+    result = simulate(_with_hazard("small", rect, 18.0), seed=1, uavs=12)
+    s, engine = result.summary, result.engine
+    given_up = [e for e in engine.events if e.kind == "site_in_hazard"]
+    assert len(given_up) == 3 and s["hazard_vehicles_caught"] == 3
+    assert sum(e.kind == "plan_complete" for e in engine.events) == 2
+    assert s["hazard_incursions"] == 0 and s["hazard_stations_lost"] == 0
+    assert s["los3_fraction"] == 1.0 and s["localizable"] is True
+    assert s["completion_time_s"] is not None
+    _assert_nothing_in(engine, rect, 18.0)
+
+
 def test_paper_hazard_of_a_tenth_of_the_floor_at_40_s():
     """Issue 14's acceptance: no vehicle enters it after it is declared, cover 1.0 on the rest."""
     result = simulate(_with_hazard("paper", PAPER_HAZARD, 40.0), seed=1)
