@@ -432,6 +432,7 @@ class DeploymentEngine(StationRepair):
         self._refresh_version = -1
         self._last_refresh = -math.inf
         self._refield_pending = True
+        self._exit_field = None  # the way out of the zones as they are now
         return lost
 
     def _exit_velocity(self, positions: np.ndarray) -> np.ndarray:
