@@ -353,6 +353,7 @@ def simulate(
         summary.update(_fault_summary(engine, struck, cover, t))
     if spec.hazards:
         summary.update(hazards.summary(world, stations, engine.cover_time))
+        summary["hazard_not_covered_reason"] = None if reached else _shortfall(engine, cover, t)
     return SimulationResult(
         summary, stations, snapshots, np.array(trajectory), engine, registered_stations=registered
     )
@@ -476,21 +477,7 @@ def _fault_summary(
     since = None
     if restored and last is not None and engine.cover_time is not None:
         since = round(max(0.0, engine.cover_time - last), 2)
-    reason = None
-    if not restored:
-        short = engine.cover_shortfall()
-        reason = repair.shortfall_reason(
-            short["stations_needed"], short["vehicles_left"], short["cells_unreachable"]
-        )
-        if reason is None and cover["los3_fraction"] < 1.0:
-            reason = f"covered on the belief map, {cover['uncovered_cells']} cells short in truth"
-        elif reason is None:
-            reason = (
-                "not localisable in truth: a station sees "
-                f"{cover['min_earlier_views']} earlier ones"
-            )
-        if not engine.settled:
-            reason += f"; time limit {t:.0f} s reached"
+    reason = None if restored else _shortfall(engine, cover, t)
     return {
         "cover_restored": restored,
         "time_to_restore_s": since,
@@ -572,6 +559,23 @@ class _HazardLog:
             # The whole floor's, hazard cells included (los3_fraction leaves them out).
             "los3_fraction_whole_floor": whole["los3_fraction"],
         }
+
+
+def _shortfall(engine: DeploymentEngine, cover: dict[str, object], t: float) -> str:
+    """Why the cover is not complete and localisable in truth at the end of a run."""
+    short = engine.cover_shortfall()
+    reason = repair.shortfall_reason(
+        short["stations_needed"], short["vehicles_left"], short["cells_unreachable"]
+    )
+    if reason is None and cover["los3_fraction"] < 1.0:
+        reason = f"covered on the belief map, {cover['uncovered_cells']} cells short in truth"
+    elif reason is None:
+        reason = (
+            f"not localisable in truth: a station sees {cover['min_earlier_views']} earlier ones"
+        )
+    if not engine.settled:
+        reason += f"; time limit {t:.0f} s reached"
+    return reason
 
 
 def _snapshot(t: float, pos: np.ndarray, engine: DeploymentEngine) -> Snapshot:

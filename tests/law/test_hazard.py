@@ -29,6 +29,7 @@ HAZARD_KEYS = {
     "hazard_cover_after_s",
     "hazard_min_clearance_m",
     "los3_fraction_whole_floor",
+    "hazard_not_covered_reason",
 }
 # A 34 m × 13 m band across the middle of the paper floor, between block-8 and block-5, its
 # east edge on block-9's west face: 442 m², 9.9 % of the free floor.
@@ -134,7 +135,7 @@ def test_hazard_over_stations_retires_them_and_the_repair_covers_the_rest():
     assert len(retired) == 2 and {e.detail["reason"] for e in retired} == {"hazard"}
     assert {e.uav for e in retired}.isdisjoint(st.uav for st in engine.stations)
     assert any(e.kind == "repair_plan" for e in engine.events)
-    assert s["hazard_incursions"] == 0
+    assert s["hazard_incursions"] == 0 and s["hazard_not_covered_reason"] is None
     assert s["los3_fraction"] == 1.0 and s["localizable"] is True
     assert 0.0 < s["hazard_cover_after_s"] < 60.0
     assert not shapely.box(*rect).intersects(shapely.multipoints(result.base_stations))
