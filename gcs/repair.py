@@ -121,7 +121,7 @@ def shortfall(planner: StationPlanner, allowed: np.ndarray, cramped: np.ndarray)
     The plan runs to the end at once and is undone: call it when the run is over.
     """
     served = (SiteStatus.REGISTERED,)
-    free = planner.belief.known_free
+    free = planner.belief.known_free & ~planner.excluded
     missing = free & (planner.count(served) < REQUIRED_VIEWS)
     if not missing.any():
         return {"cells_uncovered": 0, "stations_needed": 0, "cells_unreachable": 0}
@@ -253,6 +253,7 @@ class StationRepair:
         explorers = np.nonzero(self.code == CODE[Phase.EXPLORE])[0]
         x, y = positions[explorers].T
         inside = explorers[(x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1)]
+        inside = inside[~self.hazards.within(positions[inside], self.clearance)]  # not in one
         if located >= 3 or inside.size == 0:
             self._base_short = located < 3  # none in the box yet: try again next tick
             return

@@ -119,9 +119,11 @@ class LawLoop:
             self._pending_regained,
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
             spares_home=self._spares_home_requested,
+            hazards=self._pending_hazards,
             want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
+        self._pending_hazards = []
         self._spares_home_requested = False
         return inp
 

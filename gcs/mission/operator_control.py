@@ -57,6 +57,16 @@ class OperatorControl:
         if command == "spares-home":
             self._spares_home_requested = True
             return {"ok": True}
+        if command == "hazard":
+            polygon = np.array(request["polygon"], dtype=float)
+            t = self._engine_time()
+            try:  # the setpoint filter keeps off it at once; the engine at its next tick
+                self.safety.declare_hazard(polygon, t)
+            except ValueError as exc:
+                return {"ok": False, "reason": str(exc)}
+            self._pending_hazards.append(polygon)
+            self.say(f"gcs run: hazard zone declared by the operator at t = {t:.1f} s")
+            return {"ok": True, "engine_t": round(t, 3)}
         targets = self.uavs if command == "land-all" else [self.by_sysid.get(request["sysid"])]
         if targets == [None]:
             return {"ok": False, "reason": f"no vehicle with sysid {request['sysid']}"}

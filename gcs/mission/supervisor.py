@@ -168,6 +168,7 @@ class Supervisor(
         self._pending_landed: list[tuple[int, np.ndarray, float]] = []
         self._pending_lost: list[int] = []
         self._pending_regained: list[int] = []
+        self._pending_hazards: list[np.ndarray] = []  # declared by the operator, for the engine
         self._tasks: set[asyncio.Task] = set()
         self.counters = {"commands_sent": 0, "commands_failed": 0, "command_attempts": 0}
         self.scan_sources: dict[str, int] = {}  # scans the engine got, by telemetry source
