@@ -371,8 +371,7 @@ class _UwbAiding:
         self.world = world
         self.model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
         self.rng = np.random.default_rng([seed, 11])  # its own: no other draw moves
-        params = AidingParams(max_range_m=world.spec.uwb.los_range_m)
-        self.filters = [AidedPosition(params) for _ in range(n)]
+        self.filters = [AidedPosition() for _ in range(n)]
         self.cov: dict[int, tuple[float, float, float]] = {}  # a station's, by vehicle
         self.ranges = 0
         self.range_offset_m: float | None = None  # calibrated once the start box stands

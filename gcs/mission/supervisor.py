@@ -75,7 +75,6 @@ from ..engine_process import EngineProcess, TickOutput
 from ..fleet import FleetFile, UwbEntry
 from ..network_service import NetworkService
 from ..operator import ControlChannel
-from ..positioning.aided import AidingParams
 from ..positioning.live_network import LiveNetwork
 from ..response import ResponseIdentifier
 from ..safety import SetpointSafety
@@ -128,11 +127,7 @@ class Supervisor(
         self.clock = MissionClock(fleet.speedup)
         self.altitude = fleet.takeoff_altitude_m or mission.vehicle.takeoff_altitude_m
         self.aiding = (
-            VehicleAiding(
-                [v.uwb_node for v in fleet.vehicles],
-                AidingParams(max_range_m=mission.uwb_los_range_m),
-                speedup=fleet.speedup,
-            )
+            VehicleAiding([v.uwb_node for v in fleet.vehicles], speedup=fleet.speedup)
             if fleet.uwb_aiding
             else None
         )

@@ -70,10 +70,11 @@ class AidingParams:
     gate_short: float = 4.0  # and y ≥ −g_short √S
     reinflate_after: int = 25  # consecutive gated hinted-LOS ranges before P is inflated
     reinflate_m: float = 0.5
-    # Ranges beyond the cover's LOS range r_uwb are not fused: the deployment never relies on
-    # them, and in a building a long link is the likeliest to be NLOS the hint missed (paper
-    # seed 9, drift on: 19–33 m hinted-LOS ranges moved a vehicle 1.2 m off before it landed).
-    max_range_m: float = 15.0
+    # Longer ranges are not fused: in a building a long link is the likeliest to be NLOS the
+    # hint missed (paper seed 9, drift on: 19–33 m hinted-LOS ranges moved a vehicle 1.2 m
+    # off before it landed). Chosen on paper seeds 4, 6, 9, 15 with drift: the cover's r_uwb
+    # (15 m) dropped too much (registered RMSE up, 2 contacts), no limit kept the pulls.
+    max_range_m: float = 25.0
 
 
 USED, NLOS, GATED, DEGENERATE, FAR = "used", "nlos", "gated", "degenerate", "far"
