@@ -292,7 +292,10 @@ class _PerRangeConsoleEngine(ConsoleEngine):
         pairs = [(index[a], k) for a in due for k in range(len(ids)) if k != index[a]]
         if pairs:
             ia, ib = np.array(pairs).T
-            m = self.model.measure(self.world, pos[ia], pos[ib], self.rng)
+            id_array = np.array(ids, dtype=np.int64)
+            m = self.links.measure(
+                self.world, id_array[ia], id_array[ib], pos[ia], pos[ib], t, self.rng
+            )  # the channel model is shared: the bench compares the framing paths
             dis, fp, rx = (
                 np.asarray(v, dtype=float) for v in (m.dis_m, m.fp_rssi_dbm, m.rx_rssi_dbm)
             )

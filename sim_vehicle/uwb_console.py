@@ -44,12 +44,14 @@ import time
 import tty
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import NamedTuple, Protocol
+from typing import NamedTuple
 
 import numpy as np
 
 from uwb_driver.frame import NodeFrame, Pose, RangeNode, Role
 from uwb_driver.protocols.nlink import encode_nodeframe2_batch, encode_nodeframe3_batch
+
+from .uwb_model import HeldLinks, UwbErrorModel
 
 log = logging.getLogger(__name__)
 
@@ -67,20 +69,6 @@ class NodeState(NamedTuple):
 
 
 NodeProvider = Callable[[float], Mapping[int, NodeState]]
-
-
-class Measurements(Protocol):
-    dis_m: np.ndarray
-    fp_rssi_dbm: np.ndarray
-    rx_rssi_dbm: np.ndarray
-
-
-class RangeModel(Protocol):
-    """What the console needs of ``sim_vehicle.uwb_model.UwbErrorModel``."""
-
-    def measure(
-        self, world: object, a: np.ndarray, b: np.ndarray, rng: np.random.Generator
-    ) -> Measurements: ...
 
 
 # ----- sans-IO core ---------------------------------------------------------------------------
@@ -115,13 +103,15 @@ class ConsoleEngine:
 
     Per-node state (next report time, last reported position) is kept in arrays by id, and
     the reports are built as arrays and written by the batch encoders: no object per range.
+    Links are measured through :class:`~sim_vehicle.uwb_model.HeldLinks`: a pair that stays
+    put keeps its channel (excess, hint) from packet to packet, as on hardware.
     """
 
     def __init__(
         self,
         world: object,
         nodes: NodeProvider,
-        model: RangeModel,
+        model: UwbErrorModel,
         *,
         tag_rate_hz: float = 20.0,
         base_rate_hz: float = 5.0,
@@ -133,6 +123,7 @@ class ConsoleEngine:
         self.world = world
         self.nodes = nodes
         self.model = model
+        self.links = HeldLinks(model)
         self.tag_rate_hz = tag_rate_hz
         self.base_rate_hz = base_rate_hz
         self.rng = np.random.default_rng(seed)
@@ -199,7 +190,9 @@ class ConsoleEngine:
         ib = (others[None, :] + (others[None, :] >= due[:, None])).reshape(-1)
         if ib.size:
             ia = np.repeat(due, len(others))
-            m = self.model.measure(self.world, pos[ia], pos[ib], self.rng)
+            m = self.links.measure(
+                self.world, id_array[ia], id_array[ib], pos[ia], pos[ib], t, self.rng
+            )
             dis, fp, rx = (
                 np.asarray(v, dtype=float).reshape(-1)
                 for v in (m.dis_m, m.fp_rssi_dbm, m.rx_rssi_dbm)

@@ -132,6 +132,7 @@ All lengths in m, powers in dBm, vectorised over any leading shape of the segmen
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 from dataclasses import dataclass
@@ -579,6 +580,7 @@ class UwbErrorModel:
     thin_material_loss_db: float = 20.0  # A_ref: a region losing less acts as a fraction A/A_ref
     decode_sensitivity_dbm: float = -106.0  # no packet below this total level
     rssi_step_db: float = 0.5  # NLink carries RSSI in 0.5 dB steps
+    packet_rssi_sigma_db: float = 0.5  # a held channel's levels still jitter packet to packet
     material_override: str | None = None  # ideal: "concrete", whatever the scenario says
 
     IDEAL: ClassVar[dict[str, object]] = {
@@ -591,6 +593,7 @@ class UwbErrorModel:
         "thin_material_loss_db": 0.0,
         "decode_sensitivity_dbm": -math.inf,
         "rssi_step_db": 0.0,
+        "packet_rssi_sigma_db": 0.0,
         "material_override": "concrete",
     }
 
@@ -618,6 +621,7 @@ class UwbErrorModel:
             "nlos_gap_offset_db": self.nlos_gap_offset_db >= 0,
             "thin_material_loss_db": self.thin_material_loss_db >= 0,
             "rssi_step_db": self.rssi_step_db >= 0,
+            "packet_rssi_sigma_db": self.packet_rssi_sigma_db >= 0,
         }
         bad = [
             name for name, ok in checks.items() if not (ok and math.isfinite(getattr(self, name)))
@@ -855,3 +859,124 @@ def _material_table(frequency_hz: float) -> dict[str, np.ndarray]:
     if found is None:
         found = _TABLES[frequency_hz] = table(frequency_hz)
     return found
+
+
+# ----- links held while their ends stay put ---------------------------------------------------
+HOLD_CELL_M = 0.25  # a link keeps its channel while both ends stay in one cell this size
+HOLD_MEMORY_S = 10.0  # a channel unused this long is forgotten
+_MIX = np.array(
+    [0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB, 0xD6E8FEB86659FD93,
+     0xA0761D6478BD642F, 0xE7037ED1A0B428DB, 0x8EBC6AF09C88C6E3, 0x589965CC75374CC3],
+    dtype=np.uint64,
+)  # fmt: skip
+
+
+class HeldLinks:
+    """Each link's channel held while its two ends stay put, fresh noise per packet.
+
+    :meth:`UwbErrorModel.sample` draws every trial afresh: an ensemble of links. A real link
+    between two modules that do not move keeps its channel (the wall's material delay, the
+    first path the receiver locks onto, its multipath, its first-path gap and so its NLOS
+    hint) from one packet to the next; only the leading-edge noise and the levels' small
+    jitter change. Averaging repeated ranges of a landed pair then removes the noise but not
+    the excess, as on hardware. A link is held while both ends stay in the same
+    ``HOLD_CELL_M`` cell (a moving node gets a new channel every quarter metre or so, the
+    scale on which the multipath geometry changes) and forgotten after ``HOLD_MEMORY_S``
+    unused. Per packet on top of the held channel: N(0, σ(d)²) on the range at the packet's
+    own distance d, N(0, ``packet_rssi_sigma_db``²) on each level, the dropout draw.
+    """
+
+    def __init__(self, model: UwbErrorModel) -> None:
+        self.model = model
+        # The held part: no noise, no jitter, no per-packet loss, levels not yet quantised.
+        self.channel = dataclasses.replace(
+            model, los_sigma_m=0.0, range_sigma_per_m=0.0, dropout_probability=0.0,
+            rssi_step_db=0.0,
+        )  # fmt: skip
+        self.keys = np.zeros(0, dtype=np.uint64)
+        self.excess = np.zeros(0)  # range − distance when drawn, m (NaN: lost)
+        self.fp = np.zeros(0)
+        self.rx = np.zeros(0)
+        self.nlos = np.zeros(0, dtype=bool)
+        self.used = np.zeros(0)
+        self._region_code = np.zeros(0)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def _keys(
+        self, world: SegmentWorld, id_a: np.ndarray, id_b: np.ndarray, a: np.ndarray, b: np.ndarray
+    ):
+        swap = id_a > id_b
+        lo, hi = np.where(swap, id_b, id_a), np.where(swap, id_a, id_b)
+        first = np.where(swap[:, None], b, a)
+        second = np.where(swap[:, None], a, b)
+        cells = np.floor(np.hstack([first, second]) / HOLD_CELL_M).astype(np.int64) + (1 << 31)
+        # Which regions the link crosses now: a node stepping out of a wall's shadow within a
+        # cell is a new channel (a LOS link must not keep an NLOS excess).
+        share = MaterialMap.of(world).fractions(first[:, :2], second[:, :2])
+        crossed = share * np.linalg.norm(second - first, axis=1)[:, None] > CHORD_EPS_M
+        if len(self._region_code) != crossed.shape[1]:  # a fixed random code per region
+            self._region_code = np.random.default_rng(0).random(crossed.shape[1])
+        shadow = (crossed @ self._region_code * 2.0**52).astype(np.int64)
+        parts = np.column_stack([lo, hi, cells, shadow]).astype(np.uint64)
+        with np.errstate(over="ignore"):
+            key = np.zeros(len(parts), dtype=np.uint64)
+            for k in range(parts.shape[1]):
+                key = (key ^ (parts[:, k] * _MIX[k % len(_MIX)])) * _MIX[(k + 3) % len(_MIX)]
+                key ^= key >> np.uint64(31)
+        return key, first, second
+
+    def measure(
+        self,
+        world: SegmentWorld,
+        id_a: np.ndarray,
+        id_b: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        t: float,
+        rng: np.random.Generator,
+    ) -> RangeMeasurements:
+        """One packet on each link id_a→id_b between points ``a``, ``b`` (L, 3) at time ``t``."""
+        key, first, second = self._keys(world, id_a, id_b, a, b)
+        new, where = np.unique(key, return_index=True)
+        known = np.searchsorted(self.keys, new)
+        seen = known < len(self.keys)
+        seen[seen] = self.keys[known[seen]] == new[seen]
+        if not seen.all():  # new channels: one noise-free draw each, then kept sorted
+            rows = where[~seen]
+            held = self.channel.measure(world, first[rows], second[rows], rng)
+            drawn = np.linalg.norm(first[rows] - second[rows], axis=1)
+            order = np.argsort(np.concatenate([self.keys, new[~seen]]), kind="stable")
+            for name, values in (
+                ("keys", new[~seen]),
+                ("excess", np.asarray(held.dis_m, dtype=float) - drawn),
+                ("fp", np.asarray(held.fp_rssi_dbm, dtype=float)),
+                ("rx", np.asarray(held.rx_rssi_dbm, dtype=float)),
+                ("nlos", np.asarray(held.nlos, dtype=bool)),
+                ("used", np.full(int((~seen).sum()), t)),
+            ):
+                setattr(self, name, np.concatenate([getattr(self, name), values])[order])
+        row = np.searchsorted(self.keys, key)
+        self.used[row] = t
+        stale = t - self.used > HOLD_MEMORY_S
+        if stale.any():
+            for name in ("keys", "excess", "fp", "rx", "nlos", "used"):
+                setattr(self, name, getattr(self, name)[~stale])
+            row = np.searchsorted(self.keys, key)
+        m = self.model
+        distance = np.linalg.norm(a - b, axis=1)
+        dis = np.maximum(
+            distance + self.excess[row] + rng.normal(0.0, m.range_sigma_m(distance)), 0.0
+        )
+        jitter = m.packet_rssi_sigma_db
+        rx = self.rx[row] + rng.normal(0.0, jitter, len(row)) if jitter else self.rx[row]
+        fp = self.fp[row] + rng.normal(0.0, jitter, len(row)) if jitter else self.fp[row]
+        rx, fp = _quantise(rx, m.rssi_step_db), _quantise(fp, m.rssi_step_db)
+        lost = ~np.isfinite(dis)
+        if m.dropout_probability > 0:
+            lost |= rng.random(len(row)) < m.dropout_probability
+        dis[lost] = np.nan
+        rx[lost] = np.nan
+        fp[lost] = np.nan
+        return RangeMeasurements(dis_m=dis, fp_rssi_dbm=fp, rx_rssi_dbm=rx, nlos=self.nlos[row])

@@ -22,7 +22,8 @@ of module time have passed. :meth:`LiveNetwork.request` snapshots the rings into
 
 The problem handed to ``solve_network`` (module docstring of ``gcs.positioning.network``):
 
-    pairs     summarise_ranges over every ring sample (trimmed mean d_ij, σ_ij = σ̃/√n_ij),
+    pairs     summarise_ranges over every ring sample (trimmed mean d_ij,
+              σ_ij² = σ̃²/n_ij + σ_l², σ_l = ``LINK_SIGMA_M`` a held link's own excess),
               less the range offset b̂ calibrated on the surveyed start-box pairs
               (``calibrate_offset``; its σ_b goes into the covariance)
     fixed     the three start-box stations, at their registered (surveyed) positions
@@ -68,6 +69,9 @@ RING_SAMPLES = 64  # newest samples kept per pair: ~6 s at 5 Hz from both ends
 SOLVE_PERIOD_S = 5.0  # module s between periodic re-solves while ranges accumulate
 LANDING_PRIOR_SIGMA_M = 0.3  # σ of a landing position's prior when none is registered with it
 MIN_PRIOR_SIGMA_M = 0.05  # a fused landing position is never trusted beyond this (per axis)
+# σ_l: a held LOS link's own excess, which averaging does not remove (DW1000 LOS errors of
+# 0.1–0.3 m in cluttered rooms, Barral et al., Sensors 19(16):3464, 2019; APS011 multipath).
+LINK_SIGMA_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,7 @@ class SolveRequest:
     ring_m: np.ndarray  # (P, R) ring samples, m, NaN where not filled yet
     ring_nlos: np.ndarray  # (P, R) their NLOS hints
     sigma_m: float  # LOS σ of one range
+    link_sigma_m: float  # σ of a held link's excess (LINK_SIGMA_M)
 
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(i, j, range, NLOS hint) of every filled ring slot, (S,) each."""
@@ -154,7 +159,9 @@ def _round(value: float, digits: int) -> float | None:
 def solve(request: SolveRequest) -> LiveSolution:
     """Summarise the samples per pair and solve the network (pure; any thread)."""
     i, j, ranges_m, nlos_hint = request.samples()
-    pairs = summarise_ranges(i, j, ranges_m, nlos_hint, request.sigma_m)
+    pairs = summarise_ranges(
+        i, j, ranges_m, nlos_hint, request.sigma_m, link_sigma_m=request.link_sigma_m
+    )
     offset, offset_sigma = calibrate_offset(pairs, request.registered, request.fixed)
     result: NetworkSolution = solve_network(
         shift_ranges(pairs, offset),
@@ -264,8 +271,10 @@ class LiveNetwork:
         prior_sigma_m: float = LANDING_PRIOR_SIGMA_M,
         period_s: float = SOLVE_PERIOD_S,
         ring: int = RING_SAMPLES,
+        link_sigma_m: float = LINK_SIGMA_M,
     ) -> None:
         self.sigma_m = sigma_m
+        self.link_sigma_m = link_sigma_m
         self.prior_sigma_m = prior_sigma_m
         self.period_s = period_s
         self.ranges = StationRanges(ring)
@@ -339,6 +348,7 @@ class LiveNetwork:
             ring_m=ring_m,
             ring_nlos=ring_nlos,
             sigma_m=self.sigma_m,
+            link_sigma_m=self.link_sigma_m,
         )
 
     def accept(self, solution: LiveSolution) -> None:

@@ -11,7 +11,7 @@ Repeated ranges of one pair are reduced to one robust statistic before the solve
 
     m_ij = median_s d_ijs,   s_ij = 1.4826 · median_s |d_ijs − m_ij|          (MAD)
     kept = {s : |d_ijs − m_ij| ≤ g · max(s_ij, σ)}
-    d_ij = mean_{s∈kept} d_ijs,     σ_ij = σ̃_ij / √n,   n = |kept|
+    d_ij = mean_{s∈kept} d_ijs,     σ_ij² = σ̃_ij² / n + σ_l²,   n = |kept|
     σ̃_ij² = max(σ², (ν₀σ² + (n−1)v) / (ν₀ + n − 1))
 
 with v the kept samples' variance: the posterior mean of a scaled-inverse-χ² prior of ν₀ =
@@ -19,7 +19,10 @@ with v the kept samples' variance: the posterior mean of a scaled-inverse-χ² p
 keeps σ; one of many takes its own scatter, so the LOS multipath of real modules (a spread
 above the Gaussian σ, not in any datasheet figure) widens the covariance where it is. A pair
 costs one residual however many samples it has, and a stray sample does not move it. A pair
-is hinted LOS when most of its samples are (``rx − fp ≤ 6 dB``).
+is hinted LOS when most of its samples are (``rx − fp ≤ 6 dB``). σ_l (``link_sigma_m``) is
+the spread of a link's own excess: two modules that stay put keep their channel, and the
+first path the receiver locks onto (LOS multipath, APS011) is late by the same few
+centimetres packet after packet, so averaging takes the noise off but not that.
 
 Range offset (``calibrate_offset``)
 -----------------------------------
@@ -197,11 +200,13 @@ def summarise_ranges(
     nlos_hint: np.ndarray,
     sigma_m: float,
     trim_gate: float = TRIM_GATE,
+    link_sigma_m: float = 0.0,
 ) -> PairRanges:
     """Reduce range samples (S,) between stations ``i`` and ``j`` (S,) to one per pair.
 
     Samples with a NaN range or i = j are ignored; (i, j) and (j, i) are the same pair. See the
-    module docstring for the statistic. ``sigma_m`` is the LOS range σ of one sample.
+    module docstring for the statistic. ``sigma_m`` is the LOS range σ of one sample,
+    ``link_sigma_m`` the σ of a link's own excess that no number of samples averages out.
     """
     if sigma_m <= 0:
         raise ValueError(f"sigma_m must be positive, got {sigma_m}")
@@ -238,7 +243,7 @@ def summarise_ranges(
         i=(k // n_nodes).astype(np.intp),
         j=(k % n_nodes).astype(np.intp),
         range_m=mean,
-        sigma_m=scatter / np.sqrt(kept),
+        sigma_m=np.sqrt(scatter**2 / kept + link_sigma_m**2),
         count=kept.astype(np.intp),
         spread_m=mad,
         los_hint=los,

@@ -47,11 +47,13 @@ def _collect(
     """Console bytes for ``seconds`` of the static stations, decoded and fed to a LiveNetwork
     that knows the stations at their ``registered`` positions (the first three fixed)."""
     nodes = {k + 1: NodeState(Role.ANCHOR, (x, y, BASE_HEIGHT_M)) for k, (x, y) in enumerate(truth)}
-    # By default the ideal model: Gaussian LOS noise and an exact hint, as the bound assumes.
+    net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M)
+    # By default the ideal model: Gaussian LOS noise and an exact hint, as the bound assumes;
+    # a LOS link then has no excess of its own (σ_l = 0) for its samples not to average out.
     if model is None:
         model = UwbErrorModel.ideal(los_sigma_m=SIGMA_M, max_range_m=world.spec.uwb.max_range_m)
+        net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M, link_sigma_m=0.0)
     engine = ConsoleEngine(world, lambda t: nodes, model, base_rate_hz=5.0, seed=seed)
-    net = LiveNetwork(SIGMA_M, prior_sigma_m=PRIOR_SIGMA_M)
     for k, p in enumerate(registered):
         assert net.add_station(k + 1, p, fixed=k < 3)
     decoder = NlinkDecoder()
@@ -111,8 +113,10 @@ def test_solve_from_console_frames_is_accurate_and_consistent(
 
 def test_realistic_ranges_are_calibrated_on_the_start_box_and_the_covariance_holds() -> None:
     """The realistic UWB model (LOS multipath: a positive bias and a spread above σ, hints that
-    misclassify): the start box's surveyed pairs calibrate the range offset, and the solve's
-    covariance then holds on average (uncalibrated: 6 cm off and a mean NEES of ~110)."""
+    misclassify), each landed pair's channel held from packet to packet: the start box's
+    surveyed pairs calibrate the range offset, each pair carries its held excess σ_l, and the
+    solve's covariance holds on average. (Neither: 0.05–0.20 m off with a mean NEES of 8–180
+    per seed; the calibration alone with per-packet channels: NEES ~2.)"""
     world = load_world("small")
     model = UwbErrorModel(max_range_m=world.spec.uwb.max_range_m)
     nees, errors, offsets = [], [], []
@@ -126,14 +130,15 @@ def test_realistic_ranges_are_calibrated_on_the_start_box_and_the_covariance_hol
         nees.extend(np.einsum("ka,kab,kb->k", err, np.linalg.inv(solution.covariance[free]), err))
         errors.extend(np.sum(err**2, axis=1))
         offsets.append(solution.range_offset_m)
-        assert 0 < solution.range_offset_sigma_m < 0.03
+        assert 0 < solution.range_offset_sigma_m < 0.1
         net.accept(solution)
         assert net.range_offset_m == solution.range_offset_m
     # The trimmed mean of the model's LOS error, E = λ + p·μ_mp = 8 cm before trimming.
     assert 0.03 < np.mean(offsets) < model.mean_los_bias_m, offsets
-    # 55 stations: the mean of χ²₂ draws is 2; below 3 with margin for their correlation.
-    assert np.mean(nees) < 3.0, np.round(nees, 1)
-    assert np.sqrt(np.mean(errors)) < 0.03
+    # 55 stations: the mean of χ²₂ draws is 2; below 3 with margin for their correlation, and
+    # not so far below that the covariance says nothing.
+    assert 0.3 < np.mean(nees) < 3.0, np.round(nees, 1)
+    assert np.sqrt(np.mean(errors)) < 0.12  # the landing priors are 0.3 m off
 
 
 def test_rings_keep_memory_bounded_and_the_schedule(open_floor: World) -> None:
