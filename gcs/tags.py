@@ -107,6 +107,7 @@ class TagPositioning:
         self.dz2 = (tag_height_m - anchor_height_m) ** 2
         self.sigma_m = sigma_m
         self.anchors: dict[int, np.ndarray] = {}
+        self.anchor_cov: dict[int, tuple[float, float, float]] = {}
         self.bank = RangeFilterBank()
         self.tags: dict[int, _Tag] = {}
         self.estimates: dict[int, TagEstimate] = {}
@@ -115,9 +116,16 @@ class TagPositioning:
         self.restarts = 0  # trackers restarted at a fix they had diverged from
         self.range_offset_m = 0.0  # the network's calibrated LOS offset, off every range
 
-    def set_anchor(self, node: int, position: Iterable[float]) -> None:
-        """A base station registered at ``position`` (x, y) m: its ranges count from now on."""
+    def set_anchor(
+        self,
+        node: int,
+        position: Iterable[float],
+        covariance: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """A base station registered at ``position`` (x, y) m, with that position's covariance
+        (xx, xy, yy) m²: its ranges count from now on."""
         self.anchors[int(node)] = np.asarray(list(position)[:2], dtype=float)
+        self.anchor_cov[int(node)] = tuple(float(c) for c in covariance)
 
     def _floor_range(self, r: float) -> float:
         return math.sqrt(max(r * r - self.dz2, 0.0))
@@ -223,7 +231,8 @@ class TagPositioning:
             if dt > 0:
                 tracker.predict(dt)
             for anchor, r, hint in ranges:
-                if tracker.update_range(self.anchors[anchor], r, hint).applied:
+                cov = self.anchor_cov[anchor]
+                if tracker.update_range(self.anchors[anchor], r, hint, cov).applied:
                     self.ranges_used += 1
         state.last_time = t
         p, v = tracker.position, tracker.velocity

@@ -147,7 +147,7 @@ class LawLoop:
                 self.network_solver.add_station(
                     node, position, slot.first_three, slot.landing_sigma_m
                 )
-                self.positioning.set_anchor(node, self.network_solver.network.anchor_position(node))
+                self.positioning.set_anchor(node, *self.network_solver.network.anchor(node))
             self.run_dir.write_json(
                 "base_stations.json", stations_doc(out, self.uavs, self.network_solver.network)
             )

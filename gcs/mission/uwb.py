@@ -59,7 +59,7 @@ class UwbPositioning:
         """A solve is back (loop thread): move the tracker's anchors, log it."""
         net = self.network_solver.network
         for node in solution.nodes.tolist():
-            self.positioning.set_anchor(node, net.anchor_position(node))
+            self.positioning.set_anchor(node, *net.anchor(node))
         self.positioning.range_offset_m = net.range_offset_m
         if self.aiding is not None:
             self.aiding.range_offset_m = net.range_offset_m

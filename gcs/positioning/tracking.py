@@ -10,8 +10,15 @@ Each range d to anchor a is a scalar measurement, as the Crazyflie LPS kalman co
 them (bitcraze crazyflie-firmware, ``kalman_core/mm_distance.c``):
 
     h(x) = ‖p − a‖,   H = [(p − a)ᵀ/‖p − a‖, 0, 0]
-    ν = d − h(x),     S = H P Hᵀ + R,   R = σ²
+    ν = d − h(x),     S = H P Hᵀ + R,   R = σ² + uᵀ C_a u
     K = P Hᵀ / S,     x ← x + K ν,      P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ   (Joseph form)
+
+with u = (p − a)/‖p − a‖ and C_a the anchor's 2×2 position covariance (the network solve's):
+its uncertainty along the line of sight counts as range noise. Each range is taken as
+independent of the last, though the anchor's error repeats from one to the next (a
+Schmidt–Kalman filter would carry it as a consider state), so the filter still grows more
+confident than the anchors allow over many updates; the inflation keeps a few ranges to a
+poorly located anchor from outweighing the others.
 
 Gating: a range is applied only if its normalised innovation ν²/S is below the χ²(1) quantile
 ``gate_chi2`` (default 9, i.e. 3σ), and only if the receiver does not flag it NLOS
@@ -100,9 +107,14 @@ class TagTracker:
         self.kf.predict(F=f, Q=q)
 
     def update_range(
-        self, anchor: np.ndarray, range_m: float, nlos_hint: bool = False
+        self,
+        anchor: np.ndarray,
+        range_m: float,
+        nlos_hint: bool = False,
+        anchor_cov: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> RangeUpdate:
-        """Apply one range to ``anchor`` (2,) unless it is NaN, NLOS-hinted or gated out."""
+        """Apply one range to ``anchor`` (2,) unless it is NaN, NLOS-hinted or gated out;
+        ``anchor_cov`` the anchor's position covariance (xx, xy, yy), m²."""
         if not np.isfinite(range_m) or nlos_hint:
             self.rejected += 1
             return RangeUpdate(False, float("nan"))
@@ -110,7 +122,9 @@ class TagTracker:
         predicted = float(np.hypot(*diff))
         h = np.zeros((1, 4))
         h[0, :2] = diff / predicted if predicted > 1e-9 else (1.0, 0.0)
-        r = self.sigma_m**2
+        ux, uy = h[0, 0], h[0, 1]
+        cxx, cxy, cyy = anchor_cov
+        r = self.sigma_m**2 + ux * ux * cxx + 2.0 * ux * uy * cxy + uy * uy * cyy
         innovation = range_m - predicted
         s = float((h @ self.kf.P @ h.T)[0, 0]) + r
         nis = innovation**2 / s

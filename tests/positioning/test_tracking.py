@@ -89,3 +89,21 @@ def test_bad_arguments():
         TagTracker(np.zeros(2), sigma_m=0.0)
     with pytest.raises(ValueError, match="dt"):
         TagTracker(np.zeros(2)).predict(float("nan"))
+
+
+def test_an_uncertain_anchor_weighs_less_along_its_line_of_sight():
+    """R = σ² + uᵀC_a u: a range to an anchor whose position is uncertain along the line of
+    sight moves the tag less, and leaves its covariance larger, than one to a surveyed anchor;
+    uncertainty across the line of sight changes nothing."""
+    anchor = np.array([10.0, 0.0])  # the tag at the origin: the line of sight is along x
+
+    def after(cov: tuple[float, float, float]) -> TagTracker:
+        tracker = TagTracker(np.zeros(2), sigma_m=0.1, position_std_m=0.2)
+        assert tracker.update_range(anchor, 9.7, anchor_cov=cov).applied
+        return tracker
+
+    sure, along, across = after((0.0, 0.0, 0.0)), after((0.09, 0.0, 0.0)), after((0.0, 0.0, 0.09))
+    assert abs(along.position[0]) < 0.5 * abs(sure.position[0])
+    assert along.covariance[0, 0] > 2 * sure.covariance[0, 0]
+    np.testing.assert_allclose(across.position, sure.position)
+    np.testing.assert_allclose(across.covariance, sure.covariance)
