@@ -464,8 +464,17 @@ class DeploymentEngine(StationRepair):
                 self.fields.set(uav, to_goal)
 
     # ----- the tick --------------------------------------------------------------------------
-    def step(self, t: float, positions: np.ndarray, velocities: np.ndarray, dt: float) -> Commands:
-        """One tick of the law at time ``t`` for horizontal ``positions`` and ``velocities``."""
+    def step(
+        self,
+        t: float,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        dt: float,
+        position_sigma_m: np.ndarray | None = None,
+    ) -> Commands:
+        """One tick of the law at time ``t`` for horizontal ``positions`` and ``velocities``;
+        ``position_sigma_m`` (N,) each position's σ where it is an estimate (None: exact), by
+        which the braking filter keeps pairs further apart."""
         positions = np.asarray(positions, float)
         velocities = np.asarray(velocities, float)
         commands = Commands(np.full((self.n, 2), np.nan))
@@ -544,6 +553,7 @@ class DeploymentEngine(StationRepair):
             dt,
             KEEP_RIGHT_REACH_M,
             KEEP_RIGHT_SPEED,
+            None if position_sigma_m is None else np.asarray(position_sigma_m, float)[near],
         )[: len(airborne)]
         commands.velocity[airborne[flying]] = v[flying]
         commands.velocity[airborne[~flying]] = 0.0

@@ -57,6 +57,8 @@ class TickInput:
     want_map: bool = False  # answer with a belief snapshot (gcs.layers)
     # Hazard zones (K, 2) in m the operator declared since the last tick, declared at ``t``.
     hazards: list[np.ndarray] = field(default_factory=list)
+    # (N,) σ of each position where it is a fused estimate (UWB aiding); None: exact.
+    position_sigma_m: np.ndarray | None = None
 
 
 @dataclass
@@ -97,7 +99,7 @@ class EngineWorker:
             e.declare_hazard(polygon, inp.t)
         if len(inp.scan_uavs):
             e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
-        cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)
+        cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt, inp.position_sigma_m)
         events = e.events[self._events_seen :]
         self._events_seen = len(e.events)
         stations = [(s.uav, (float(s.position[0]), float(s.position[1]))) for s in e.stations]

@@ -1011,16 +1011,19 @@ def braking_filter(
     accel: float,
     gain: float,
     floor: float,
+    pad: np.ndarray,
     iterations: int,
 ) -> np.ndarray:
     """``gcs.law.braking_filter`` over the candidate ``pairs`` within ``reach``: the caps of
     every pair and wall point, relaxed together by ``relax_closing_speeds``; a pair closer
-    than ``floor`` gets the negative cap −(floor − r)·gain: it is sent apart."""
+    than ``floor`` gets the negative cap −(floor − r)·gain: it is sent apart. ``pad`` (N,)
+    widens each pair's separation, floor and reach by √(pad_i² + pad_j²)."""
     n, k_max = obstacle_valid.shape
     keep = np.empty(pairs.shape[0], dtype=np.int64)
     count = 0
     for p in range(pairs.shape[0]):
-        if distance[p] < reach:
+        a, b = pairs[p, 0], pairs[p, 1]
+        if distance[p] < reach + math.sqrt(pad[a] * pad[a] + pad[b] * pad[b]):
             keep[count] = p
             count += 1
     i = np.empty(count, dtype=np.int64)
@@ -1037,7 +1040,11 @@ def braking_filter(
         r = distance[keep[q]]
         unit[q, 0] = nx / _floor(r, 1e-9)
         unit[q, 1] = ny / _floor(r, 1e-9)
-        cap[q] = _braking_curve(r - separation, accel, gain) if r >= floor else (r - floor) * gain
+        extra = math.sqrt(pad[a] * pad[a] + pad[b] * pad[b])
+        if r >= floor + extra:
+            cap[q] = _braking_curve(r - separation - extra, accel, gain)
+        else:
+            cap[q] = (r - floor - extra) * gain
         both = steered[a] and steered[b]
         share_i[q] = 0.5 if both else (1.0 if steered[a] else 0.0)
         share_j[q] = 0.5 if both else (1.0 if steered[b] else 0.0)
@@ -1071,6 +1078,7 @@ def interaction_step(
     obstacle_points: np.ndarray,
     obstacle_valid: np.ndarray,
     wall_terms: np.ndarray,
+    pad: np.ndarray,
     pairs: np.ndarray,
     keep_right_params: tuple,
     repulsion: tuple,
@@ -1143,6 +1151,7 @@ def interaction_step(
         accel,
         gain,
         floor,
+        pad,
         iterations,
     )
 

@@ -57,6 +57,7 @@ The sum is saturated at v_max and the change of velocity per step at a_max·dt.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -404,6 +405,7 @@ def braking_filter(
     candidates: np.ndarray | None = None,
     hold_s: float | np.ndarray = 0.0,
     measured: np.ndarray | None = None,
+    position_sigma_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """Cap every closing speed at what the braking curve allows (a safety filter).
 
@@ -432,16 +434,24 @@ def braking_filter(
     a, p = params.accel_m_s2, params.gain_per_s
     hold = np.broadcast_to(np.asarray(hold_s, dtype=float), (len(positions),))
     longest = float(hold.max()) if len(hold) else 0.0
+    pad = _separation_pad(params, position_sigma_m, len(positions))
     reach = params.uav_separation_m + braking_distance(2 * v_max, a, p) + 2 * v_max * longest
-    pairs = neighbour_pairs(positions, reach, candidates)
+    pairs = neighbour_pairs(
+        positions, reach + math.sqrt(2.0) * float(pad.max(initial=0.0)), candidates
+    )
     # Contiguous whatever the pair count: one compiled signature of the kernel below, so no
     # compile mid-flight when a single pair comes along.
     i, j = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
     n = positions[j] - positions[i]
     r = np.hypot(n[:, 0], n[:, 1])
     n /= np.maximum(r, 1e-9)[:, None]
-    cap = held_braking_curve(r - params.uav_separation_m, a, p, np.maximum(hold[i], hold[j]))
-    cap = np.where(r < params.uav_floor_m, (r - params.uav_floor_m) * p, cap)  # sent apart
+    extra = np.hypot(pad[i], pad[j])  # k σ of the pair's relative position
+    near = r < reach + extra  # each pair's own padded reach, as the kernel cuts it
+    i, j, n, r, extra = i[near], j[near], n[near], r[near], extra[near]
+    hold_ij = np.maximum(hold[i], hold[j])
+    cap = held_braking_curve(r - params.uav_separation_m - extra, a, p, hold_ij)
+    floor = params.uav_floor_m + extra
+    cap = np.where(r < floor, (r - floor) * p, cap)  # sent apart
     if measured is not None:
         lag_i = np.einsum("pk,pk->p", measured[i] - desired[i], n)
         lag_j = np.einsum("pk,pk->p", desired[j] - measured[j], n)
@@ -586,8 +596,12 @@ def interaction_step(
     dt: float,
     keep_right_reach: float,
     keep_right_speed: float,
+    position_sigma_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """Commanded velocities (N, 2) from the goal velocities, by the law's interactions in turn.
+
+    ``position_sigma_m`` (N,): each position's σ (a fused estimate's); the braking filter
+    then keeps pairs ``braking.position_sigmas`` σ of their relative position further apart.
 
     ``keep_right`` is added to ``goal``, then ``interaction_velocity``; ``limit_velocity``
     saturates the sum against the measured ``velocities``; ``braking_filter`` has the last
@@ -601,6 +615,9 @@ def interaction_step(
     reach, constants = _interaction_constants(
         repulsion, alignment, shill, braking, v_max, a_max, dt, keep_right_reach, keep_right_speed
     )
+    pad = _separation_pad(braking, position_sigma_m, len(positions))
+    if pad.size:
+        reach += math.sqrt(2.0) * float(pad.max())
     return kernels.interaction_step(
         positions,
         np.ascontiguousarray(velocities, dtype=float),
@@ -609,10 +626,21 @@ def interaction_step(
         np.ascontiguousarray(obstacle_points, dtype=float),
         np.ascontiguousarray(obstacle_valid, dtype=bool),
         np.ascontiguousarray(wall_terms, dtype=bool),
+        pad,
         np.ascontiguousarray(neighbour_pairs(positions, reach), dtype=np.int64),
         *constants,
         BRAKING_ITERATIONS,
     )
+
+
+def _separation_pad(
+    braking: BrakingParams, position_sigma_m: np.ndarray | None, n: int
+) -> np.ndarray:
+    """(N,) k·σ_i, k = ``position_sigmas``: a pair's separation widens by √(pad_i² + pad_j²)."""
+    if position_sigma_m is None:
+        return np.zeros(n)
+    sigma = np.nan_to_num(np.asarray(position_sigma_m, dtype=float), nan=0.0)
+    return np.ascontiguousarray(braking.position_sigmas * np.maximum(sigma, 0.0))
 
 
 @functools.lru_cache(maxsize=8)

@@ -87,9 +87,12 @@ class SetpointSafety:
         desired: np.ndarray,
         steered: np.ndarray,
         measured: np.ndarray,
+        position_sigma_m: np.ndarray | None = None,
     ) -> np.ndarray:
         """Safe horizontal velocities (M, 2) for UAVs ``uavs`` at ``positions`` (M, 2): out of
         any obstacle's clearance it crept into (``law.push_out_of_margin``), then braked.
+        ``position_sigma_m`` (M,): the positions' σ where they are fused estimates (the pairs'
+        separation widens by it, as in the engine).
 
         ``desired`` (M, 2) is the command of the ``steered`` UAVs and the measured velocity of
         the others (airborne, not steered: landing, lost); only steered UAVs are slowed, and
@@ -132,6 +135,7 @@ class SetpointSafety:
             self.v_max,
             hold_s=hold,
             measured=np.ascontiguousarray(measured, dtype=float),
+            position_sigma_m=position_sigma_m,
         )
 
     def warm_up(self) -> None:

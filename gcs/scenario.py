@@ -101,6 +101,12 @@ class BrakingParams(_Block):
     uav_floor_m: float = Field(
         0.65, gt=0, description="A pair closer than this is sent apart (a last resort), m."
     )
+    position_sigmas: float = Field(
+        2.0,
+        ge=0,
+        description="Separation and floor widened by this many σ of a pair's relative "
+        "position (fused estimates' σ; 0 with exact positions).",
+    )
     obstacle_clearance_m: float = Field(0.45, gt=0, description="Closest to an obstacle, m.")
     accel_m_s2: float = Field(2.0, gt=0, description="a of D: the braking assumed, m/s².")
     gain_per_s: float = Field(2.0, gt=0, description="p of D, 1/s.")

@@ -249,7 +249,8 @@ def simulate(
                 ranges = proximity.apply(wedges, spec.sensor.max_range_m)
                 localized = np.full(len(scanning), proximity.localized)
             engine.observe_scans(scanning, known[scanning], ranges, localized)
-        commands = engine.step(t, known, known_vel, DT)
+        sigma = aiding.sigma() if aiding is not None else None
+        commands = engine.step(t, known, known_vel, DT, sigma)
         landing[commands.land] = True
         if commands.take_off:  # re-launched for a repair: it flies again
             landing[commands.take_off] = False
@@ -463,6 +464,10 @@ class _UwbAiding:
             fi.update_range(dis[j], pk, ck, dz, nlos[j])
             fk.update_range(dis[j], pi, ci, dz, nlos[j])
             self.ranges += 2
+
+    def sigma(self) -> np.ndarray:
+        """(N,) each vehicle's fused σ (the larger semi-axis), m."""
+        return np.array([f.sigma_m for f in self.filters])
 
     def land(self, uav: int, odometry: np.ndarray) -> np.ndarray:
         """A station registered: its fused position; its covariance kept as the anchor's."""

@@ -120,12 +120,24 @@ class LawLoop:
             None if all(scan_localized) else np.array(scan_localized, dtype=bool),
             spares_home=self._spares_home_requested,
             hazards=self._pending_hazards,
+            position_sigma_m=self._position_sigmas(),
             want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
         self._pending_hazards = []
         self._spares_home_requested = False
         return inp
+
+    def _position_sigmas(self) -> np.ndarray | None:
+        """(N,) each vehicle's fused σ where the GCS fuses UWB with odometry, else None."""
+        if self.aiding is None:
+            return None
+        sigma = np.zeros(len(self.uavs))
+        for slot in self.uavs:
+            fused = self.aiding.filters.get(slot.entry.uwb_node)
+            if fused is not None and slot.uav is not None:
+                sigma[slot.uav] = fused.sigma_m
+        return sigma
 
     def _apply(self, out: TickOutput, t: float) -> None:
         previous = self.output

@@ -83,9 +83,11 @@ class SetpointStream:
             & np.isfinite(measured).all(axis=1)
         )
         safe = np.zeros_like(velocity)  # no position: hover
+        sigma = self._position_sigmas()
+        uavs = np.array([s.uav for s in slots])
         safe[known] = self.safety.filter(
-            np.array([s.uav for s in slots])[known], positions[known], velocity[known],
-            is_steered[known], measured[known],
+            uavs[known], positions[known], velocity[known], is_steered[known], measured[known],
+            None if sigma is None else sigma[uavs[known]],
         )  # fmt: skip
         self._identify_response(steered, known[: len(steered)], safe[: len(steered)])
         climb = self.mission.vehicle.climb_rate_m_s

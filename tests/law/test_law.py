@@ -517,10 +517,38 @@ def test_compiled_interactions_match_the_array_equations(n, spread, seed):
     assert lv == pytest.approx(law.limit_velocity(goal + iv, vel, V_MAX, A_MAX, DT), rel=1e-9)
     reach = 0.9 + law.braking_distance(2 * V_MAX, 2.0, 2.0)
     bf = kernels.braking_filter(
-        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 0.65, 12
-    )
+        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 0.65,
+        np.zeros(len(pos)), 12,
+    )  # fmt: skip
     expected = law.braking_filter(pos, lv, steered, pts, valid, brk, V_MAX, pairs)
     assert bf == pytest.approx(expected, rel=1e-9)
+    # Fused positions with their σ: every pair's separation and floor widened alike.
+    sigma = np.random.default_rng(seed).uniform(0.0, 0.4, len(pos))
+    bf = kernels.braking_filter(
+        pos, lv, steered, pts, valid, pairs, distance, reach, 0.9, 0.45, 2.0, 2.0, 0.65,
+        brk.position_sigmas * sigma, 12,
+    )  # fmt: skip
+    expected = law.braking_filter(
+        pos, lv, steered, pts, valid, brk, V_MAX, pairs, position_sigma_m=sigma
+    )
+    assert bf == pytest.approx(expected, rel=1e-9, abs=1e-12)
+
+
+def test_uncertain_positions_brake_further_apart() -> None:
+    """Two UAVs closing head on: with σ = 0.3 m each (k = 2: 0.85 m more) the filter allows a
+    smaller closing speed at the same distance, and sends them apart where exact positions
+    would only stop them."""
+    b = BrakingParams()
+    pos = np.array([[0.0, 0.0], [1.4, 0.0]])
+    v = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    steered = np.ones(2, dtype=bool)
+    pts, valid = np.zeros((2, 1, 2)), np.zeros((2, 1), dtype=bool)
+    exact = law.braking_filter(pos, v, steered, pts, valid, b, V_MAX)
+    fused = law.braking_filter(pos, v, steered, pts, valid, b, V_MAX, position_sigma_m=[0.3, 0.3])
+    closing_exact, closing_fused = exact[0, 0] - exact[1, 0], fused[0, 0] - fused[1, 0]
+    assert closing_exact > 0 > closing_fused  # 1.4 m < 0.65 + 0.85: pushed apart
+    pad = b.position_sigmas * np.hypot(0.3, 0.3)
+    assert closing_fused == pytest.approx((1.4 - b.uav_floor_m - pad) * b.gain_per_s)
 
 
 @settings(max_examples=40, deadline=None)
