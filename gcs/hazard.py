@@ -10,7 +10,9 @@ the live supervisor's operator command) holds, :func:`parse_rectangle` reads the
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -88,6 +90,32 @@ def _nearest_on(lines: shapely.Geometry, points: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2))
     joins = shapely.shortest_line(lines, shapely.points(points))
     return shapely.get_coordinates(joins).reshape(-1, 2, 2)[:, 0]
+
+
+def check_polygon(vertices: Any, floor: Sequence | None = None) -> np.ndarray:
+    """An operator's hazard polygon, checked: its vertices (K, 2) in m. ValueError says what
+    is wrong: not K ≥ 3 finite [x, y] pairs, no area, crossing itself (which side would be the
+    hazard is a guess) or, given the ``floor`` outline, wholly off the floor (it would close
+    nothing: most likely a typing error)."""
+    try:
+        points = np.asarray(vertices, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("a hazard polygon is a list [[x, y], ...] of numbers, in m") from None
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError("a hazard polygon is a list [[x, y], ...] of numbers, in m")
+    if len(points) < 3:
+        raise ValueError(f"a hazard polygon needs at least 3 vertices, not {len(points)}")
+    if not np.isfinite(points).all():
+        raise ValueError("a hazard polygon's coordinates must be finite numbers")
+    polygon = shapely.Polygon(points)
+    if polygon.area <= 0.0:
+        raise ValueError("a hazard polygon needs a positive area (its vertices are collinear)")
+    if not polygon.is_valid:
+        why = shapely.is_valid_reason(polygon)
+        raise ValueError(f"a hazard polygon must not cross itself ({why})")
+    if floor is not None and polygon.intersection(shapely.Polygon(floor)).area <= 0.0:
+        raise ValueError("the hazard polygon lies wholly outside the floor")
+    return points
 
 
 def hazard_outline(polygon: shapely.Geometry) -> np.ndarray:

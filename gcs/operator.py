@@ -110,9 +110,8 @@ class ControlChannel:
             sysid = request.get("sysid")
             if not isinstance(sysid, int) or isinstance(sysid, bool):
                 return self._logged(request, _refused(command, "land needs an integer sysid"))
-        if command == "hazard" and not _is_polygon(request.get("polygon")):
-            reason = "hazard needs a polygon [[x, y], ...] of at least 3 vertices, in m"
-            return self._logged(request, _refused(command, reason))
+        if command == "hazard" and (problem := _polygon_problem(request.get("polygon"))):
+            return self._logged(request, _refused(command, problem))
         try:
             reply = await self.handler(request)
         except Exception as exc:  # the channel must never take the mission down
@@ -121,11 +120,16 @@ class ControlChannel:
 
     def _logged(self, request: dict[str, Any], reply: dict[str, Any]) -> dict[str, Any]:
         if reply.get("command") != "status":  # polled often: not worth a log line each
+            extra = {}
+            if reply.get("command") == "hazard" and reply["ok"]:
+                # The declaration as the GCS took it: what a replay of the run shows, and when.
+                extra = {"polygon": request["polygon"], "engine_t": reply.get("engine_t")}
             self.log(
                 command=reply.get("command"),
                 sysid=request.get("sysid"),
                 ok=reply["ok"],
                 reason=reply.get("reason"),
+                **extra,
             )
         return reply
 
@@ -135,17 +139,23 @@ class ControlChannel:
         await writer.drain()
 
 
-def _is_polygon(value: Any) -> bool:
-    """At least three [x, y] vertices of finite numbers."""
+def _polygon_problem(value: Any) -> str | None:
+    """Why ``value`` is not at least three [x, y] vertices of finite numbers (None: it is).
+    The geometry (area, crossing itself, on the floor) is the mission's to judge."""
 
     def number(v: Any) -> bool:
-        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        return isinstance(v, int | float) and not isinstance(v, bool)
 
-    return (
+    if not (
         isinstance(value, list)
-        and len(value) >= 3
         and all(isinstance(p, list) and len(p) == 2 and all(map(number, p)) for p in value)
-    )
+    ):
+        return "hazard needs a polygon [[x, y], ...] of numbers, in m"
+    if len(value) < 3:
+        return f"hazard needs a polygon of at least 3 vertices, not {len(value)}"
+    if not all(math.isfinite(c) for p in value for c in p):
+        return "hazard polygon coordinates must be finite numbers (no NaN or infinity)"
+    return None
 
 
 def _refused(command: Any, reason: str) -> dict[str, Any]:

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..hazard import check_polygon
 from .slots import SlotState
 
 
@@ -58,9 +59,9 @@ class OperatorControl:
             self._spares_home_requested = True
             return {"ok": True}
         if command == "hazard":
-            polygon = np.array(request["polygon"], dtype=float)
             t = self._engine_time()
             try:  # the setpoint filter keeps off it at once; the engine at its next tick
+                polygon = check_polygon(request["polygon"], self.mission.area)
                 self.safety.declare_hazard(polygon, t)
             except ValueError as exc:
                 return {"ok": False, "reason": str(exc)}
