@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .. import layers
+from ..hazard import hazard_outline
 
 if TYPE_CHECKING:
     from ..mission import Supervisor
@@ -64,6 +65,11 @@ def static_info(mission: Any, sysids: list[int], mode: str) -> dict[str, Any]:
     }
 
 
+def hazard_doc(polygon: Any, t: float) -> dict[str, Any]:
+    """A declared hazard as the page draws it: its outline (m) and declaration time (engine s)."""
+    return {"t": _r(t, 3), "polygon": [[_r(x, 3), _r(y, 3)] for x, y in polygon]}
+
+
 def encode_codes(codes: Any) -> str:
     return base64.b64encode(codes.astype("uint8").tobytes()).decode()
 
@@ -107,6 +113,7 @@ class LiveSource:
         self.sup = supervisor
         self.events = EventTail(supervisor.run_dir.path / "events.jsonl")
         self.tag_seen: dict[int, tuple[float, float]] = {}  # tag → (estimate time, wall)
+        self._hazards: list[dict[str, Any]] = []  # built once per declaration
 
     def static(self) -> dict[str, Any]:
         return static_info(self.sup.mission, [s.sysid for s in self.sup.slots], "live")
@@ -193,7 +200,22 @@ class LiveSource:
             "vehicles": vehicles,
             "stations": stations,
             "tags": tags,
+            "hazards": self._hazard_docs(),
         }
+
+    def _hazard_docs(self) -> list[dict[str, Any]]:
+        """Every hazard the GCS has declared (the operator's, as the setpoint filter holds them
+        from the moment they are acknowledged), with its declaration time. A few polygons of a
+        few vertices each: they ride in every frame, so the page shows one at the next frame
+        and a client that joins later has them all."""
+        if self.sup.safety is None:  # before the launch: nothing can have been declared
+            return self._hazards
+        zones = self.sup.safety.hazards
+        for k in range(len(self._hazards), len(zones.polygons)):
+            self._hazards.append(
+                hazard_doc(hazard_outline(zones.polygons[k]), zones.declared_at_s[k])
+            )
+        return self._hazards
 
     def _station(self, slot: Any, position: Any) -> dict[str, Any]:
         """A station where it registered and, once the network solve has it, where the solve

@@ -1,12 +1,12 @@
 """The live page over a finished run directory: ``gcs report RUN_DIR --web``.
 
 Everything is read once from the run directory: ``trajectory.npz`` (positions and law phases
-per tick), ``events.jsonl`` (stations as the engine registered them, the event log),
-``tags.jsonl`` (tag estimates), ``network.jsonl`` (each network solve's stations and their
-covariances: the page's station ellipses) and ``belief.npz`` (the GCS's belief map, as
-learned; a run recorded before these existed replays without them). The time axis is the
-engine's (0 at the first law tick), as ``trajectory.npz`` has it; events and tags, stamped in
-mission time, are shifted by the ``deployment_start`` event's time.
+per tick), ``events.jsonl`` (stations as the engine registered them, hazards as the operator
+declared them, the event log), ``tags.jsonl`` (tag estimates), ``network.jsonl`` (each network
+solve's stations and their covariances: the page's station ellipses) and ``belief.npz`` (the
+GCS's belief map, as learned; a run recorded before these existed replays without them). The
+time axis is the engine's (0 at the first law tick), as ``trajectory.npz`` has it; events and
+tags, stamped in mission time, are shifted by the ``deployment_start`` event's time.
 
 The page asks for the state at a time over HTTP (``/api/frame?t=``): a request, not a command,
 and the WebSocket stays read-only.
@@ -28,7 +28,7 @@ import numpy as np
 from aiohttp import web
 
 from ..rundir import load_jsonl
-from .live import encode_codes, event_row, static_info
+from .live import encode_codes, event_row, hazard_doc, static_info
 
 TRAIL_S = 15.0  # engine s of trail behind each vehicle
 TRACK_S = 60.0  # engine s of tag track
@@ -42,6 +42,25 @@ class ReplayError(ValueError):
 
 def _finite(value: float, digits: int = 2) -> float | None:
     return round(float(value), digits) if math.isfinite(value) else None
+
+
+def replay_hazards(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The hazards declared in a run, from its events, in declaration order: each accepted
+    operator ``hazard`` command (its polygon, engine time). A run logged before those events
+    carried the polygon has the engine's ``hazard_declared`` (at the engine's next tick)."""
+    operator = [
+        hazard_doc(e["polygon"], float(e["engine_t"]))
+        for e in events
+        if e.get("source") == "operator" and e.get("command") == "hazard" and e.get("ok")
+        and e.get("polygon") and e.get("engine_t") is not None
+    ]  # fmt: skip
+    if operator:
+        return operator
+    return [
+        hazard_doc(e["polygon"], float(e["engine_t"]))
+        for e in events
+        if e.get("source") == "engine" and e.get("event") == "hazard_declared"
+    ]
 
 
 class ReplaySource:
@@ -78,6 +97,7 @@ class ReplaySource:
             for e in events
             if e.get("source") == "engine" and e.get("event") == "station_registered"
         ]
+        self.hazards = replay_hazards(events)
         self.tags: dict[int, list[dict[str, Any]]] = {}
         tags_path = run_dir / "tags.jsonl"
         if tags_path.exists():
@@ -227,6 +247,7 @@ class ReplaySource:
             "vehicles": vehicles,
             "stations": stations,
             "tags": tags,
+            "hazards": [h for h in self.hazards if h["t"] <= t_k + 1e-6],
             "events": self.events[max(0, e - 200) : e],
             "map_index": m,
         }

@@ -16,7 +16,8 @@
   // Exposed for the tests and for a curious operator's console.
   const ff = (window.ff = {
     static: null, frame: null, map: null, frames: 0, maps: 0,
-    drawn: { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0 },
+    drawn: { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0, hazards: 0 },
+    hazardLabels: [],
   });
   const trails = new Map(); // sysid → [[x, y], ...] (live: built from frames)
   const tracks = new Map(); // tag → [[x, y], ...]
@@ -235,6 +236,28 @@
       const [ny, nx] = ff.map.shape;
       ctx.drawImage(mapImage, px(g.origin[0]), py(g.origin[1] + ny * g.resolution), nx * g.resolution * s, ny * g.resolution * s);
     }
+    // Hazard zones over the map, under everything that flies: no-go from their time on.
+    const hazards = f && f.hazards ? f.hazards : [];
+    const labels = [];
+    for (const h of hazards) {
+      ctx.beginPath();
+      h.polygon.forEach((p, k) => (k ? ctx.lineTo(px(p[0]), py(p[1])) : ctx.moveTo(px(p[0]), py(p[1]))));
+      ctx.closePath();
+      ctx.fillStyle = "rgba(255,40,40,0.22)";
+      ctx.fill();
+      ctx.fillStyle = hatch();
+      ctx.fill();
+      ctx.strokeStyle = "#ff4040";
+      ctx.lineWidth = 1.5 * dpr;
+      ctx.stroke();
+      const label = `hazard, t = ${h.t.toFixed(1)} s`;
+      const top = h.polygon.reduce((a, p) => (p[1] > a[1] || (p[1] === a[1] && p[0] < a[0]) ? p : a));
+      ctx.fillStyle = "#ffb0b0";
+      ctx.font = `${11 * dpr}px sans-serif`;
+      ctx.fillText(label, px(top[0]) + 3 * dpr, py(top[1]) + 13 * dpr); // inside, below its top
+      labels.push(label);
+    }
+    ff.hazardLabels = labels;
     ctx.strokeStyle = "#e8e8e8";
     ctx.lineWidth = 1.5 * dpr;
     ctx.beginPath();
@@ -242,7 +265,7 @@
     ctx.closePath();
     ctx.stroke();
     scaleBar();
-    const drawn = { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0 };
+    const drawn = { vehicles: 0, stations: 0, station_ellipses: 0, tags: 0, sites: 0, hazards: hazards.length };
     if (f) {
       const at = new Map(f.vehicles.map((v) => [v.sysid, v]));
       // Relay edges: stations within relay range of each other.
@@ -339,6 +362,21 @@
       }
     }
     ff.drawn = drawn;
+  }
+
+  let hatchPattern = null;
+  function hatch() {
+    // Red diagonal hatching, one tile made once (device pixels: a fixed look at any zoom).
+    if (hatchPattern) return hatchPattern;
+    const dpr = window.devicePixelRatio || 1, n = Math.round(8 * dpr);
+    const tile = document.createElement("canvas");
+    tile.width = tile.height = n;
+    const t = tile.getContext("2d");
+    t.strokeStyle = "rgba(255,60,60,0.7)";
+    t.lineWidth = Math.max(1, dpr);
+    t.beginPath(); t.moveTo(0, n); t.lineTo(n, 0); t.moveTo(-1, 1); t.lineTo(1, -1); t.moveTo(n - 1, n + 1); t.lineTo(n + 1, n - 1); t.stroke();
+    hatchPattern = ctx.createPattern(tile, "repeat");
+    return hatchPattern;
   }
 
   function ellipse(x, y, cov, colour) {
