@@ -31,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
         if args.command == "land":
             sysid = int(args.target)
         elif args.command == "hazard":
+            if args.target is None:
+                raise ValueError
             x0, y0, x1, y1 = (float(v) for v in args.target.split(","))
             if not (x1 > x0 and y1 > y0):
                 raise ValueError

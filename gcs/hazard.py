@@ -108,7 +108,7 @@ def check_polygon(vertices: Any, floor: Sequence | None = None) -> np.ndarray:
     if not np.isfinite(points).all():
         raise ValueError("a hazard polygon's coordinates must be finite numbers")
     polygon = shapely.Polygon(points)
-    if polygon.area <= 0.0:
+    if shapely.make_valid(polygon).area <= 0.0:  # a bow tie's signed area may be 0: not this
         raise ValueError("a hazard polygon needs a positive area (its vertices are collinear)")
     if not polygon.is_valid:
         why = shapely.is_valid_reason(polygon)

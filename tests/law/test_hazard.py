@@ -4,6 +4,7 @@ simulator's incursion count, the cover on the floor outside the hazards."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 
 import numpy as np
@@ -286,6 +287,7 @@ def test_supervisor_declares_the_operators_hazard_to_the_filter_and_the_next_tic
     _, mission = load_scenario("small")
     said: list[str] = []
     supervisor = SimpleNamespace(
+        mission=mission,
         deploy_start=0.0,
         safety=SetpointSafety(mission, 2, 0.25),
         _engine_time=lambda: 12.5,
@@ -302,3 +304,31 @@ def test_supervisor_declares_the_operators_hazard_to_the_filter_and_the_next_tic
     flat = [[0, 0], [1, 1], [2, 2]]  # no area: refused, nothing declared
     reply = asyncio.run(Supervisor._on_operator(supervisor, {"command": "hazard", "polygon": flat}))
     assert reply["ok"] is False and len(supervisor._pending_hazards) == 1
+    for bad, why in (
+        ([[2, 2], [6, 6], [6, 2], [2, 6]], "must not cross itself"),  # a bow tie
+        ([[30, 30], [35, 30], [35, 35]], "outside the floor"),
+    ):
+        reply = asyncio.run(
+            Supervisor._on_operator(supervisor, {"command": "hazard", "polygon": bad})
+        )
+        assert reply["ok"] is False and why in reply["reason"], reply
+    assert len(supervisor._pending_hazards) == 1 and len(supervisor.safety.hazards.polygons) == 1
+
+
+def test_check_polygon_says_what_is_wrong():
+    from gcs.hazard import check_polygon
+
+    floor = [[0, 0], [20, 0], [20, 20], [0, 20]]
+    assert check_polygon([[18, 18], [25, 18], [25, 25]], floor).shape == (3, 2)  # partly on it
+    for bad, why in (
+        ([[1, 1], [5, 1]], "at least 3 vertices"),
+        ([[1, 1], [np.nan, 1], [5, 5]], "finite"),
+        ([[1, 1], [np.inf, 1], [5, 5]], "finite"),
+        ([[1, 1], [2, 2], [3, 3]], "positive area"),
+        ([[2, 2], [6, 6], [6, 2], [2, 6]], "must not cross itself"),
+        ([[30, 30], [35, 30], [35, 35]], "wholly outside the floor"),
+        ([[1, 1, 1], [2, 2, 2], [3, 1, 1]], "[[x, y], ...]"),
+        ("here", "[[x, y], ...]"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(why)):
+            check_polygon(bad, floor)

@@ -134,3 +134,20 @@ def test_replay_shows_the_hazard_from_its_declaration_time(
     assert seen["after"]["labels"] == [f"hazard, t = {declared:.1f} s"]
     assert seen["back"]["hazards"] == [] and seen["back"]["labels"] == []
     assert watch.errors == [], watch.errors
+
+
+def test_replay_reads_the_operators_declarations_else_the_engines() -> None:
+    from gcs.web.replay import replay_hazards
+
+    square = [[1.0, 1.0], [3.0, 1.0], [3.0, 3.0], [1.0, 3.0]]
+    operator = {"source": "operator", "event": "command", "command": "hazard", "ok": True}
+    events = [
+        operator | {"ok": False, "reason": "crosses itself"},  # refused: never shown
+        operator | {"polygon": square, "engine_t": 40.25},
+        {"source": "engine", "event": "hazard_declared", "engine_t": 40.3, "polygon": square},
+    ]
+    assert replay_hazards(events) == [{"t": 40.25, "polygon": square}]
+    # A run logged before the operator's event carried the polygon: the engine's.
+    old = [{k: v for k, v in e.items() if k not in ("polygon", "engine_t")} for e in events[:2]]
+    assert replay_hazards([*old, events[2]]) == [{"t": 40.3, "polygon": square}]
+    assert replay_hazards(old) == []
