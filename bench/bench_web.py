@@ -285,6 +285,7 @@ def frame_cost(count: int, frames: int = 50) -> dict[str, object]:
                     state=SlotState.FLYING,
                     position=np.array([*rng.uniform(0, 70, 2), 1.5]),
                     vehicle=SimpleNamespace(telemetry=tel),
+                    entry=SimpleNamespace(uwb_node=k + 1),
                 )
             )
         tag = TagEstimate(200, 1.0, (55.0, 48.0), (0.1, 0.0), 0.3, None, None, 8, 6,
@@ -302,7 +303,8 @@ def frame_cost(count: int, frames: int = 50) -> dict[str, object]:
             beliefs=[layers.BeliefSnapshot(1.0, codes, 0.5, [])],
             deploy_start=0.0, _engine_time=lambda: 12.0, clock=SimpleNamespace(now=lambda: 12.0),
             stop=SimpleNamespace(is_set=lambda: False), slots_on_time=99, slots_scheduled=100,
-            ticks=100,
+            ticks=100, safety=None,  # no hazard declared
+            network_solver=SimpleNamespace(network=SimpleNamespace(station=lambda node: None)),
         )  # fmt: skip
         source = LiveSource(sup)
         json.dumps(source.frame())  # the event log's first read
