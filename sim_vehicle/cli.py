@@ -16,6 +16,10 @@ per-vehicle summary.
 process: every vehicle's UWB node (id = system id) at its true position, reporting as an
 anchor once landed and disarmed, and the scenario's tags walking their paths, all on the
 simulated clock (``--speedup`` included). The fleet file then names it in its ``uwb`` entry.
+``--uwb-silence SYSID@S`` switches one vehicle's module off at simulated time S (it sends
+nothing and answers no one's ranging); ``station@S`` does so to the first vehicle that lands
+after flying (a flown base station), S after it came to rest; ``SYSID@usr1`` and
+``station@usr1`` when the process gets SIGUSR1.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import signal
 import sys
@@ -105,6 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--uwb-base-rate", type=float, default=5.0, help="vehicle node report rate, Hz (default 5)"
     )
     p.add_argument(
+        "--uwb-silence",
+        metavar="SYSID@S|station@S|SYSID@usr1|station@usr1",
+        type=UwbSilence.parse,
+        help="fault: one vehicle's UWB module falls silent, at simulated time S, or S after "
+        "the first vehicle that flew comes to rest on the floor (station@S); @usr1: on SIGUSR1",
+    )
+    p.add_argument(
         "--ideal",
         action="store_true",
         help="no error sources: navigation without drift (vehicle.nav_drift: none) and the "
@@ -153,15 +165,82 @@ def fleet_document(
     return doc
 
 
+class UwbSilence:
+    """A fault: one vehicle's UWB module switched off (no frames, no ranges to it).
+
+    Who: a system id, or ``station``: the first vehicle that came to rest on the floor, motors
+    off, after it flew (a flown base station). When: ``at_s`` simulated seconds from the start
+    (for ``station``: from when it came to rest), or, with ``at_s`` None, when
+    :meth:`trigger` is called (the CLI's SIGUSR1).
+    """
+
+    def __init__(self, sysid: int | None, at_s: float | None) -> None:
+        self.sysid = sysid
+        self.station = sysid is None  # the first flown station, chosen when it lands
+        self.at_s = at_s
+        self.silenced: int | None = None  # the node, once off
+        self._triggered: float | None = None  # simulated time of the trigger
+        self._rested: float | None = None  # when the chosen station came to rest
+        self._flew: np.ndarray | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> UwbSilence:
+        who, sep, when = text.partition("@")
+        try:
+            at_s = None if when == "usr1" else float(when)
+            sysid = None if who == "station" else int(who)
+        except ValueError:
+            sep = ""
+        if (
+            not sep
+            or (at_s is not None and not (math.isfinite(at_s) and at_s >= 0))
+            or (sysid is not None and sysid < 1)
+        ):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected SYSID@S, station@S, SYSID@usr1 or station@usr1"
+            )
+        return cls(sysid, at_s)
+
+    def trigger(self) -> None:
+        """Switch the module off now (``at_s`` None): the next console step does it."""
+        if self._triggered is None:
+            self._triggered = -math.inf
+
+    def off(self, t: float, fleet: Fleet, resting: np.ndarray) -> int | None:
+        """The node switched off at simulated time ``t`` (None while none is); ``resting``
+        per vehicle: on the floor, motors off."""
+        if self.silenced is not None:
+            return self.silenced
+        if self._flew is None:
+            self._flew = np.zeros(fleet.count, dtype=bool)
+        self._flew |= ~fleet.on_ground_mask()  # airborne once: armed on the floor is not
+        start = 0.0
+        if self.station:
+            landed = np.flatnonzero(self._flew & resting)
+            if self._rested is None and landed.size:  # the first flown station, kept
+                self.sysid, self._rested = int(fleet.sysids[landed[0]]), t
+            start = self._rested
+        who = self.sysid
+        if who is None or start is None:
+            return None
+        due = self._triggered is not None if self.at_s is None else t - start >= self.at_s
+        if due:
+            self.silenced = who
+            print(f"sim_vehicle: UWB module of sysid {who} off at t = {t:.1f} s", flush=True)
+        return self.silenced
+
+
 class FleetUwbNodes:
     """The console's nodes: every vehicle (node id = system id) and the scenario's tags.
 
     A vehicle reports as an anchor once it rests on the floor with its motors off, as a plain
-    node otherwise; its module sits ``BASE_HEIGHT_M`` above the airframe's position.
+    node otherwise; its module sits ``BASE_HEIGHT_M`` above the airframe's position. A module
+    switched off (:class:`UwbSilence`) is left out: it neither reports nor is ranged.
     """
 
-    def __init__(self, fleet: Fleet, world: World) -> None:
+    def __init__(self, fleet: Fleet, world: World, silence: UwbSilence | None = None) -> None:
         self.fleet = fleet
+        self.silence = silence
         self.tags = {t.node_id: TagWalk(t.path, t.speed_m_s, t.loop) for t in world.spec.tags}
         clash = sorted(set(self.tags) & {int(s) for s in fleet.sysids})
         if clash:
@@ -171,12 +250,14 @@ class FleetUwbNodes:
         fleet = self.fleet
         pos = fleet.pos.copy()
         anchored = fleet.on_ground_mask() & ~fleet.motors
+        off = self.silence.off(t, fleet, anchored) if self.silence is not None else None
         states = {
             int(sysid): NodeState(
                 Role.ANCHOR if anchored[i] else Role.NODE,
                 (float(pos[i, 0]), float(pos[i, 1]), float(pos[i, 2]) + BASE_HEIGHT_M),
             )
             for i, sysid in enumerate(fleet.sysids)
+            if int(sysid) != off
         }
         for nid, walk in self.tags.items():
             states[nid] = NodeState(Role.TAG, (*walk.position(t), TAG_HEIGHT_M))
@@ -204,6 +285,11 @@ class SimVehicleApp:
             raise ValueError(f"--count {args.count}: must be 1..254 (255 is the GCS)")
         if not 0.0 <= args.velocity_lag <= 10.0:  # also refuses NaN
             raise ValueError(f"--velocity-lag {args.velocity_lag}: must be 0..10 s")
+        silence = args.uwb_silence
+        if silence is not None and not args.uwb:
+            raise ValueError("--uwb-silence needs the UWB console (--uwb)")
+        if silence is not None and not silence.station and silence.sysid > args.count:
+            raise ValueError(f"--uwb-silence: no vehicle with sysid {silence.sysid}")
         self.args = args
         self.world = load_world(args.scenario)
         self.key = load_signing_key(args.signing_key) if args.signing_key else None
@@ -262,7 +348,7 @@ class SimVehicleApp:
         """The simulated UWB console, stepped by the simulator's clock after every tick."""
         engine = ConsoleEngine(
             self.world,
-            FleetUwbNodes(self.fleet, self.world),
+            FleetUwbNodes(self.fleet, self.world, args.uwb_silence),
             UwbErrorModel.for_world(self.world, ideal=self.args.ideal or None),
             tag_rate_hz=args.uwb_rate,
             base_rate_hz=args.uwb_base_rate,
@@ -285,6 +371,8 @@ class SimVehicleApp:
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
+        if self.args.uwb_silence is not None:
+            loop.add_signal_handler(signal.SIGUSR1, self.args.uwb_silence.trigger)
         sim = self.simulator
         try:
             await sim.open()
