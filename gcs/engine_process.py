@@ -4,8 +4,8 @@ The engine (``gcs.deployment.DeploymentEngine``) is pure but may take from milli
 seconds a tick (map refreshes, station planning), and many of its numpy and scipy calls hold
 the GIL. :class:`EngineProcess` runs it in a child process, so the ground station's asyncio
 loop (links, setpoints, landings, UWB) never waits for it: a tick goes in as a
-:class:`TickInput` (positions, fresh scans, landings, losses) and comes back as a
-:class:`TickOutput` (velocities, landings, new events, phases, stations).
+:class:`TickInput` (positions, fresh scans, landings, losses, stations retired) and comes back
+as a :class:`TickOutput` (velocities, landings, take-offs, new events, phases, stations).
 """
 
 from __future__ import annotations
@@ -57,6 +57,8 @@ class TickInput:
     want_map: bool = False  # answer with a belief snapshot (gcs.layers)
     # Hazard zones (K, 2) in m the operator declared since the last tick, declared at ``t``.
     hazards: list[np.ndarray] = field(default_factory=list)
+    # Base stations (uav, reason) that stopped serving since the last tick (UWB silence).
+    retired: list[tuple[int, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -73,6 +75,7 @@ class TickOutput:
     exploration_starved: bool = False
     belief: layers.BeliefSnapshot | None = None
     short_of_vehicles: bool = False  # every vehicle placed, the plan wanted more
+    take_off: list[int] = field(default_factory=list)  # landed UAVs to fly again (a repair)
 
 
 class EngineWorker:
@@ -95,6 +98,8 @@ class EngineWorker:
             e.request_spares_home()
         for polygon in inp.hazards:
             e.declare_hazard(polygon, inp.t)
+        for reason in dict.fromkeys(r for _, r in inp.retired):
+            e.retire_stations([u for u, r in inp.retired if r == reason], inp.t, reason)
         if len(inp.scan_uavs):
             e.observe_scans(inp.scan_uavs, inp.scan_positions, inp.scan_ranges, inp.scan_localized)
         cmds = e.step(inp.t, inp.positions, inp.velocities, inp.dt)
@@ -114,6 +119,7 @@ class EngineWorker:
             e.exploration_starved,
             layers.snapshot(e, inp.t) if inp.want_map else None,
             e.fleet_short,
+            list(cmds.take_off),
         )
 
 

@@ -6,7 +6,7 @@ format is in docs/architecture.md; ``sim_vehicle --write-fleet`` writes one::
     scenario: paper                 # bundled name, or a scenario file (relative to this file)
     vehicles:
       - {url: "udpin:127.0.0.1:14540", sysid: 1, uwb_node: 1, origin: [3.2, 60.1]}
-    uwb: {url: "socket://127.0.0.1:7000", protocol: nlink}
+    uwb: {url: "socket://127.0.0.1:7000", protocol: nlink}  # + station_silent_s: 5
     # optional
     signing: {key_file: fleet.key}  # 32 raw bytes or 64 hex characters, relative to this file
     setpoint_rate_hz: 10            # the law's tick and the fleet-wide setpoint rate
@@ -81,6 +81,13 @@ class UwbEntry(_Strict):
     tag_height_m: float = Field(1.2, ge=0, description="Tag above the floor (shoulder), m")
     anchor_height_m: float = Field(0.1, ge=0, description="Module of a landed UAV, m")
     range_sigma_m: float = Field(0.1, gt=0, description="LOS range σ for tracking, m")
+    station_silent_s: float = Field(
+        5.0,
+        gt=0,
+        le=600,
+        description="A base station whose module sends nothing this long while the others "
+        "report is retired and the cover repaired, s (vehicle time)",
+    )
 
     @field_validator("protocol")
     @classmethod

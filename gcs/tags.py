@@ -119,6 +119,12 @@ class TagPositioning:
         """A base station registered at ``position`` (x, y) m: its ranges count from now on."""
         self.anchors[int(node)] = np.asarray(list(position)[:2], dtype=float)
 
+    def remove_anchor(self, node: int) -> None:
+        """A base station retired (its module silent): its ranges count no more."""
+        self.anchors.pop(int(node), None)
+        for state in self.tags.values():
+            state.latest.pop(int(node), None)
+
     def _floor_range(self, r: float) -> float:
         return math.sqrt(max(r * r - self.dz2, 0.0))
 

@@ -194,6 +194,9 @@ def run_summary(
         "vehicles_lost": sum(s.state is SlotState.LOST for s in sup.slots),
         "vehicles_failed": sum(s.state is SlotState.FAILED for s in sup.slots),
         "vehicles_absent": sum(s.state is SlotState.ABSENT for s in sup.slots),
+        # Stations retired (UWB silence) and landed vehicles flown again for the repair.
+        "stations_retired": sorted(sup.uavs[u].sysid for u in sup.stations_retired),
+        "relaunched": sup.relaunches,
         "vehicles": vehicles,
         "tags": rundir.tag_errors(sup.world, sup.run_dir.path / "tags.jsonl", deployed_at),
         "positioning": {

@@ -1,9 +1,9 @@
 """The deployment loop: the engine's ticks, on the law's clock.
 
-Every tick gathers the live positions, fresh scans and the vehicles landed, lost and regained
-since the last, awaits the engine's answer (``gcs.engine_process``), applies it (events,
-new stations, landings, setpoints), records the trajectory and decides whether the
-deployment is over: deployed, out of time, or out of vehicles.
+Every tick gathers the live positions, fresh scans, the vehicles landed, lost and regained
+and the stations retired since the last, awaits the engine's answer (``gcs.engine_process``),
+applies it (events, new stations, take-offs, landings, setpoints), records the trajectory and
+decides whether the deployment is over: deployed, out of time, or out of vehicles.
 """
 
 from __future__ import annotations
@@ -42,8 +42,13 @@ class LawLoop:
     async def _law_loop(self) -> None:
         loop = asyncio.get_running_loop()
         period = self.clock.wall(1.0 / self.fleet.setpoint_rate_hz)
-        self.deploy_start = self.clock.now()
-        self.log_event("gcs", "deployment_start", None)
+        if self.deploy_start is None:
+            self.deploy_start = self.clock.now()
+            self.log_event("gcs", "deployment_start", None)
+        else:  # a repair once deployed: the law's clock goes on from where it was
+            self.idle_since = None
+            t = round(self._engine_time(), 3)
+            self.log_event("gcs", "deployment_resumed", None, engine_t=t)
         start = loop.time()
         k = 0
         previous_t = None
@@ -121,9 +126,10 @@ class LawLoop:
             spares_home=self._spares_home_requested,
             hazards=self._pending_hazards,
             want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
+            retired=self._pending_retired,
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
-        self._pending_hazards = []
+        self._pending_hazards, self._pending_retired = [], []
         self._spares_home_requested = False
         return inp
 
@@ -139,7 +145,8 @@ class LawLoop:
                 "engine", event.kind, sysid, engine_t=round(event.t, 3), uav=event.uav,
                 **event.detail,
             )  # fmt: skip
-        if previous is None or len(previous.stations) != len(out.stations):
+        # Stations come and go (a retirement may leave as many as there were).
+        if previous is None or [u for u, _ in previous.stations] != [u for u, _ in out.stations]:
             for uav, position in out.stations:
                 slot = self.uavs[uav]
                 node = slot.entry.uwb_node
@@ -148,9 +155,12 @@ class LawLoop:
                     node, position, slot.first_three, slot.landing_sigma_m
                 )
                 self.positioning.set_anchor(node, self.network_solver.network.anchor_position(node))
+                self.silence.watch(node, self.clock.now())
             self.run_dir.write_json(
                 "base_stations.json", stations_doc(out, self.uavs, self.network_solver.network)
             )
+        for uav in out.take_off:  # landed, flown again for a repair
+            self._relaunch(self.uavs[uav])
         for uav in out.land:
             slot = self.uavs[uav]
             if slot.first_three and slot.state is SlotState.GROUND:
@@ -170,7 +180,10 @@ class LawLoop:
         """End the law loop (and, with exit_when_deployed, the mission) when it is over."""
         if out.cover_time is not None and not self.cover_reported:
             self.cover_reported = True
-            self.say(f"gcs run: cover objective met at t = {out.cover_time:.1f} s")
+            again = " again (repaired)" if self.stations_retired else ""
+            self.say(f"gcs run: cover objective met{again} at t = {out.cover_time:.1f} s")
+        elif out.cover_time is None:  # a retirement took it away: say so when it is back
+            self.cover_reported = False
         if out.settled and self.settled_at is None:
             self.settled_at = t
         reason = None
@@ -188,7 +201,8 @@ class LawLoop:
                 if out.cover_time is None
                 else f"time limit {self.time_limit_s:g} s reached before every vehicle landed"
             )
-        active = [p for p in out.phase if p not in (Phase.STATION, Phase.PARKED, Phase.LOST)]
+        idle = (Phase.STATION, Phase.PARKED, Phase.LOST, Phase.RETIRED)
+        active = [p for p in out.phase if p not in idle]
         if active or self._pending_landed or out.cover_time is not None:
             self.idle_since = None
         elif self.idle_since is None:

@@ -1,8 +1,9 @@
 """A vehicle's life in the mission: heard, preflighted, launched, landed, disarmed.
 
 Open the links and wait for the vehicles, check them before flight, create the engine over
-the vehicles that passed, arm and take off all but the first three, land a vehicle (and, for
-a station, register it with the engine), and disarm those armed on the floor at the end.
+the vehicles that passed, arm and take off all but the first three, take off again a landed
+vehicle the engine flies for a repair, land a vehicle (and, for a station, register it with
+the engine), and disarm those armed on the floor at the end.
 """
 
 from __future__ import annotations
@@ -250,6 +251,28 @@ class VehicleLifecycle:
         self.log_event(
             "gcs", "under_velocity_control", slot.sysid, mode=slot.vehicle.telemetry.mode
         )
+
+    def _relaunch(self, slot: Slot) -> None:
+        """The engine flies a landed vehicle again, a spare for a repair (a parked spare, one
+        landing at home, or a station no longer localisable): take it off as at launch."""
+        node = slot.entry.uwb_node
+        self.silence.forget(node)
+        self.positioning.remove_anchor(node)  # a station that flies again is no anchor
+        self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")
+
+    async def _relaunch_one(self, slot: Slot) -> None:
+        if slot.landing_task is not None and not slot.landing_task.done():
+            await asyncio.wait({slot.landing_task})  # on the floor first, then up again
+        if slot.state is not SlotState.LANDED:  # a landing that failed, a lost vehicle
+            self.log_event("gcs", "relaunch_failed", slot.sysid, state=slot.state.value)
+            if slot.state not in (SlotState.LOST, SlotState.FAILED):  # the engine knows those
+                self._pending_lost.append(slot.uav)
+            return
+        self.relaunches += 1
+        slot.reengaged = False  # a new flight: one hand-back allowed again
+        self.log_event("gcs", "relaunch", slot.sysid, reason="repair")
+        self.say(f"gcs run: sysid {slot.sysid} takes off again for the repair")
+        await self._launch_one(slot, 0.0, self.clock.wall(self.fleet.timeouts.launch_s))
 
     async def _launch_steps(self, slot: Slot) -> None:
         """Arm, take off, hand over; each step skipped if already done, the lot tried twice."""

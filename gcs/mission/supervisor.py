@@ -18,8 +18,12 @@
    anchor; the stations' inter-station UWB ranges re-solve the network
    (``gcs.network_service``, in a worker thread), and the tag tracker's anchors move to the
    solved positions;
-7. once the cover objective is met the engine sends the spares home and lands them; the
-   mission keeps positioning tags until stopped (or ends, with ``exit_when_deployed``).
+7. a station whose UWB module falls silent for ``uwb.station_silent_s`` while the others
+   report is retired (``gcs.station_silence``): the engine repairs the cover, and the landed
+   spares it flies again are armed, taken off and handed to velocity control as at launch;
+8. once the cover objective is met the engine sends the spares home and lands them; the
+   mission keeps positioning tags until stopped (or ends, with ``exit_when_deployed``); a
+   station retired then starts the law loop again, on the same clock, for the repair.
 
 Frames: vehicle i's LOCAL_POSITION_NED has its origin at the fleet file's ``origin`` (x0, y0):
 x = x0 + east, y = y0 + north. Setpoints go back as north = v_y, east = v_x and
@@ -44,7 +48,8 @@ responsibility reads and changes that state and calls the others (a landing is s
 the launch, the setpoint stream, the law loop, the watch and the operator). As components
 each would hold that whole state (or the supervisor itself), so the responsibilities are mixin
 classes of :class:`Supervisor`, each in its module, over the state its ``__init__`` sets up:
-``lifecycle`` (links, preflight, launch, landing), ``uwb`` (tags, network solve),
+``lifecycle`` (links, preflight, launch, re-launch, landing), ``uwb`` (tags, network solve,
+silent stations),
 ``operator_control``, ``setpoints`` (setpoint stream, safety filter, response), ``law_loop``
 (the engine's ticks, the end conditions) and ``watch`` (heartbeats, velocity control). What
 needs no shared state is plain: ``slots`` (slots, clock, result) and ``documents`` (the run's
@@ -80,6 +85,7 @@ from ..positioning.live_network import LiveNetwork
 from ..response import ResponseIdentifier
 from ..safety import SetpointSafety
 from ..scenario import Mission
+from ..station_silence import StationSilence
 from ..tags import TagPositioning, UwbFeed
 from .documents import run_info, run_summary, stations_doc
 from .law_loop import LawLoop
@@ -157,6 +163,9 @@ class Supervisor(
             LiveNetwork(uwb.range_sigma_m), self._on_network_solution, self._on_network_error
         )
         self.uwb: UwbFeed | None = None
+        self.silence = StationSilence(uwb.station_silent_s)  # stations whose module went quiet
+        self.stations_retired: list[int] = []  # engine indices, in order
+        self.relaunches = 0
         self.output: TickOutput | None = None
         self.output_wall = -math.inf
         self.deploy_start: float | None = None  # mission time of the first law tick
@@ -169,6 +178,8 @@ class Supervisor(
         self._pending_lost: list[int] = []
         self._pending_regained: list[int] = []
         self._pending_hazards: list[np.ndarray] = []  # declared by the operator, for the engine
+        self._pending_retired: list[tuple[int, str]] = []  # (uav, reason), for the engine
+        self._law_task: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()
         self.counters = {"commands_sent": 0, "commands_failed": 0, "command_attempts": 0}
         self.scan_sources: dict[str, int] = {}  # scans the engine got, by telemetry source
@@ -279,7 +290,7 @@ class Supervisor(
                 self._spawn(self._heartbeat_loop(), "gcs heartbeat")
             await self._launch()
             if not self.stop.is_set():
-                self._spawn(self._law_loop(), "law")
+                self._law_task = self._spawn(self._law_loop(), "law")
                 self._spawn(self._watch_loop(), "watch")
             await self.stop.wait()
             exit_code, reason = self.outcome or (130, self.stop_reason or "stopped")

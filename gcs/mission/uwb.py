@@ -1,8 +1,12 @@
-"""The UWB side of the mission: the firefighter tag feed and the network solve's answers.
+"""The UWB side of the mission: the firefighter tag feed, the network solve's answers and
+the stations that fall silent.
 
 Every UWB frame goes to the network solve (``gcs.network_service``), to the vehicles' aiding
 and to the tag tracker; a solve that comes back moves the tracker's anchors to the solved
-station positions.
+station positions. A station whose module has sent nothing for ``uwb.station_silent_s`` while
+the others report (``gcs.station_silence``) is retired: the engine repairs the cover, and the
+tracker drops it as an anchor. It stays in the network solve: it has not moved, so the ranges
+it measured before it fell silent still hold (and, with none new, it pulls on no one).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ class UwbPositioning:
 
         def on_frame(frame) -> None:
             t = self.clock.now()
+            self.silence.heard(frame.id, t)
             self.network_solver.on_frame(frame)
             if self.aiding is not None:
                 self.aiding.on_frame(frame, self.network_solver.network.anchor)
@@ -55,11 +60,30 @@ class UwbPositioning:
             raise MissionError(f"uwb: {exc}") from None
         self.log_event("gcs", "uwb_open", None, url=uwb.url, protocol=uwb.protocol)
 
+    def _check_silent_stations(self) -> None:
+        """Retire the stations whose module fell silent: the engine hears of it at this tick."""
+        if self.uwb is None:  # no feed, no silence to judge
+            return
+        by_node = {s.entry.uwb_node: s for s in self.uavs}
+        for node, quiet in self.silence.silent(self.clock.now()):
+            slot = by_node[node]
+            self.stations_retired.append(slot.uav)
+            self.positioning.remove_anchor(node)  # no tag range to it can come; none is used
+            self._pending_retired.append((slot.uav, "uwb_silent"))
+            self.log_event(
+                "gcs", "station_retired", slot.sysid, reason="uwb_silent", silent_s=round(quiet, 2)
+            )
+            self.say(
+                f"gcs run: base station sysid {slot.sysid} retired: its UWB module silent for "
+                f"{quiet:.1f} s; repairing the cover"
+            )
+
     def _on_network_solution(self, solution: LiveSolution, seconds: float) -> None:
         """A solve is back (loop thread): move the tracker's anchors, log it."""
         net = self.network_solver.network
         for node in solution.nodes.tolist():
-            self.positioning.set_anchor(node, net.anchor_position(node))
+            if node in self.positioning.anchors:  # not a retired one, nor one flown again
+                self.positioning.set_anchor(node, net.anchor_position(node))
         self.positioning.range_offset_m = net.range_offset_m
         if self.aiding is not None:
             self.aiding.range_offset_m = net.range_offset_m

@@ -1,7 +1,9 @@
-"""Watching the links: heartbeats both ways, loop health, and vehicles out of control.
+"""Watching the links: heartbeats both ways, loop health, vehicles out of control and base
+stations whose UWB module fell silent.
 
 A vehicle silent for ``heartbeat_lost_s`` is lost to the law and resumes if heard again under
-velocity control; one that left velocity control is handed back once, then landed.
+velocity control; one that left velocity control is handed back once, then landed. A station
+retired once the deployment was over starts the law loop again for the repair.
 """
 
 from __future__ import annotations
@@ -60,6 +62,11 @@ class FleetWatch:
                     streaming=len(self.net.streamer),
                 )  # fmt: skip
                 window_start, max_lag, ticks0 = now, 0.0, ticks
+            self._check_silent_stations()
+            if self._pending_retired and self._law_task.done() and self.outcome is None:
+                # Deployed, positioning tags: the engine must fly the repair.
+                self.say("gcs run: a station was retired after deployment; flying the repair")
+                self._law_task = self._spawn(self._law_loop(), "law")
             phase = self.output.phase if self.output is not None else None
             for slot in self.uavs:
                 v = slot.vehicle
