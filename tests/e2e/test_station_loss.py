@@ -1,0 +1,70 @@
+"""A base station's UWB module falls silent once the fleet is deployed: the GCS retires it, a
+parked spare takes off again, the cover is repaired, and everything ends on the floor.
+
+Real processes on real sockets: sim_vehicle (its UWB console switches the first flown
+station's module off on SIGUSR1: ``--uwb-silence station@usr1``) and ``gcs run``.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+from pathlib import Path
+
+from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
+
+
+def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path) -> None:
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1")
+    gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "240")
+    try:
+        first = gcs.wait_event(lambda e: e["event"] == "deployed", 300, "the first deployment")
+        sim.proc.send_signal(signal.SIGUSR1)
+        silenced = wait_for(
+            lambda: re.search(r"UWB module of sysid (\d+) off", sim.output()), 60, "the silence"
+        )
+        victim = int(silenced.group(1))
+        retired = gcs.wait_event(
+            lambda e: e["event"] == "station_retired" and e["source"] == "gcs", 120, "the retire"
+        )
+        again = gcs.wait_event(
+            lambda e: e["event"] == "deployed" and e["t"] > retired["t"], 240, "the repair"
+        )
+        gcs.proc.send_signal(signal.SIGINT)
+        code = gcs.wait(180)
+        stats = sim.stop()
+    finally:
+        gcs.kill()
+        sim.kill()
+    out = gcs.output()
+    assert "Traceback" not in out, out
+    assert code == 0, gcs.story()  # stopped after deployment
+    assert retired["sysid"] == victim and retired["reason"] == "uwb_silent", retired
+    assert 5.0 <= retired["silent_s"] < 8.0, retired  # station_silent_s 5, 0.1 s watch period
+    events = gcs.events()
+    assert any(
+        e["source"] == "engine" and e["event"] == "station_retired" and e["sysid"] == victim
+        for e in events
+    ), gcs.story()
+    relaunched = [e["sysid"] for e in events if e["event"] == "relaunch"]
+    assert relaunched and victim not in relaunched, gcs.story()
+    back = {
+        e["sysid"]
+        for e in events
+        if e["event"] == "under_velocity_control" and e["t"] > retired["t"]
+    }
+    assert set(relaunched) <= back, gcs.story()  # each flew again under velocity control
+    summary = gcs.summary()
+    assert summary["stations_retired"] == [victim], summary["stations_retired"]
+    assert summary["relaunched"] == len(relaunched)
+    assert summary["los3_fraction"] == 1.0 and summary["localizable"], gcs.story()
+    assert summary["completion_time_s"] is not None, gcs.story()
+    assert summary["collisions"] == 0, gcs.story()
+    stations = {row["sysid"] for row in summary["network"]["stations"]}
+    assert victim not in stations  # no longer a station of the cover
+    print(
+        f"retire: victim {victim} silent {retired['silent_s']} s, first deployed at "
+        f"t = {first['t']} s, retired at {retired['t']} s, deployed again at {again['t']} s; "
+        f"relaunched {relaunched}; {summary['base_stations']} stations; network {stations}"
+    )
+    assert_all_landed(stats, sim.output())
