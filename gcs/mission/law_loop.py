@@ -51,11 +51,13 @@ class LawLoop:
             self.log_event("gcs", "deployment_resumed", None, engine_t=t)
         start = loop.time()
         k = 0
+        counted = self.slots_scheduled  # slots of earlier runs of this loop (a repair, a pause)
         previous_t = None
         while True:
             if not self._resumed.is_set():
                 if not await self._wait_resumed():
                     return
+                counted = self.slots_scheduled
                 start, k, previous_t = loop.time(), 0, None
             due = start + k * period
             delay = due - loop.time()
@@ -75,7 +77,7 @@ class LawLoop:
             if finished <= due + period:
                 self.slots_on_time += 1
             k = max(k + 1, math.floor((finished - start) / period) + 1)
-            self.slots_scheduled = k
+            self.slots_scheduled = counted + k
             self._record(t)
             if self._check_end(t, out):
                 return

@@ -15,7 +15,7 @@ from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
 
 
 def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path) -> None:
-    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1")
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1", count=10)
     gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "240")
     try:
         first = gcs.wait_event(lambda e: e["event"] == "deployed", 300, "the first deployment")
