@@ -49,11 +49,10 @@ the launch, the setpoint stream, the law loop, the watch and the operator). As c
 each would hold that whole state (or the supervisor itself), so the responsibilities are mixin
 classes of :class:`Supervisor`, each in its module, over the state its ``__init__`` sets up:
 ``lifecycle`` (links, preflight, launch, re-launch, landing), ``uwb`` (tags, network solve,
-silent stations),
-``operator_control``, ``setpoints`` (setpoint stream, safety filter, response), ``law_loop``
-(the engine's ticks, the end conditions) and ``watch`` (heartbeats, velocity control). What
-needs no shared state is plain: ``slots`` (slots, clock, result) and ``documents`` (the run's
-JSON documents).
+silent stations), ``operator_control``, ``setpoints`` (setpoint stream, safety filter,
+response), ``law_loop`` (the engine's ticks, the end conditions) and ``watch`` (heartbeats,
+velocity control, the silence check and a repair once deployed). What needs no shared state
+is plain: ``slots`` (slots, clock, result) and ``documents`` (the run's JSON documents).
 """
 
 from __future__ import annotations
