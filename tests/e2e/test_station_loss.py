@@ -1,8 +1,10 @@
-"""A base station's UWB module falls silent once the fleet is deployed: the GCS retires it, a
-parked spare takes off again, the cover is repaired, and everything ends on the floor.
+"""A base station's UWB module falls silent: the GCS retires it, the engine repairs the cover
+(with parked spares taken off again), and everything ends on the floor. Once deployed (the
+law loop starts again), and mid-deployment with ``--exit-when-deployed``.
 
 Real processes on real sockets: sim_vehicle (its UWB console switches the first flown
-station's module off on SIGUSR1: ``--uwb-silence station@usr1``) and ``gcs run``.
+station's module off: ``--uwb-silence station@usr1`` on SIGUSR1, ``station@S`` S after it
+landed) and ``gcs run``.
 """
 
 from __future__ import annotations
@@ -66,5 +68,37 @@ def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path)
         f"retire: victim {victim} silent {retired['silent_s']} s, first deployed at "
         f"t = {first['t']} s, retired at {retired['t']} s, deployed again at {again['t']} s; "
         f"relaunched {relaunched}; {summary['base_stations']} stations; network {stations}"
+    )
+    assert_all_landed(stats, sim.output())
+
+
+def test_station_silent_mid_deployment_delays_the_end_until_repaired(tmp_path: Path) -> None:
+    """``--exit-when-deployed``: the first flown station falls silent 1 s after it landed,
+    while the others still land; the run ends only once the repair is in (exit 0)."""
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@1", count=10)
+    gcs = Gcs(sim.fleet_path, tmp_path / "run", "--exit-when-deployed", "--time-limit", "240")
+    try:
+        code = gcs.wait(300)
+        stats = sim.stop()
+    finally:
+        gcs.kill()
+        sim.kill()
+    out = gcs.output()
+    assert "Traceback" not in out, out
+    assert code == 0, gcs.story()
+    victim = int(re.search(r"UWB module of sysid (\d+) off", sim.output()).group(1))
+    events = gcs.events()
+    (retired,) = [e for e in events if e["event"] == "station_retired" and e["source"] == "gcs"]
+    assert retired["sysid"] == victim, retired
+    (deployed,) = [e for e in events if e["event"] == "deployed"]
+    assert deployed["t"] > retired["t"], gcs.story()  # not deployed before the repair
+    summary = gcs.summary()
+    assert summary["stations_retired"] == [victim]
+    assert summary["los3_fraction"] == 1.0 and summary["localizable"], gcs.story()
+    assert summary["collisions"] == 0, gcs.story()
+    print(
+        f"retire mid-deployment: victim {victim} retired at t = {retired['t']} s, deployed at "
+        f"{deployed['t']} s, relaunched {summary['relaunched']}, cover at "
+        f"{summary['gcs_cover_time_s']} s"
     )
     assert_all_landed(stats, sim.output())
