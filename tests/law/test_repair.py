@@ -126,3 +126,36 @@ def test_simulate_command_injects_faults(tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(path.read_text())
     assert summary["stations_retired"] == 2 and summary["cover_restored"] is True
+
+
+def test_engine_worker_retires_at_the_tick_and_answers_the_take_offs():
+    """The live path: TickInput.retired goes to retire_stations with its reason, and the
+    spares it re-launches come back in TickOutput.take_off."""
+    from gcs.deployment import DeploymentEngine
+    from gcs.engine_process import EngineWorker, TickInput
+    from gcs.phases import Phase
+    from gcs.scenario import mission_of
+
+    world = load_world("small")
+    start = world.start_positions(8, np.random.default_rng(1))
+    worker = EngineWorker(DeploymentEngine(mission_of(world), start))
+    engine = worker.engine
+    empty = np.zeros(0, dtype=np.intp)
+    ranges = np.zeros((0, world.spec.sensor.sectors))
+
+    def tick(t: float, **extra):
+        inp = TickInput(t, 0.1, start, np.zeros_like(start), empty, np.zeros((0, 2)), ranges,
+                        extra.pop("landed", []), [], [], **extra)  # fmt: skip
+        return worker.tick(inp)
+
+    first = tick(0.1).land  # the first three land where they stand
+    assert sorted(first) == sorted(engine.first_three)
+    assert len(tick(0.2, landed=[(u, start[u], 0.2) for u in first]).stations) == 3
+    spare = next(u for u in range(8) if u not in first)
+    engine._enter(spare, Phase.PARKED)  # as if it had landed at home
+    out = tick(0.3, retired=[(first[0], "uwb_silent")])
+    (event,) = [e for e in out.events if e.kind == "station_retired"]
+    assert event.uav == first[0] and event.detail["reason"] == "uwb_silent"
+    assert out.phase[first[0]] is Phase.RETIRED
+    assert out.take_off == [spare] and out.phase[spare] is Phase.EXPLORE
+    assert first[0] not in [u for u, _ in out.stations]
