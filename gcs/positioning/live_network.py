@@ -46,6 +46,10 @@ What the tracker uses
 ---------------------
 :meth:`LiveNetwork.anchor_position`: a station's solved position once a converged solve gives
 it a finite σ, else its registered one. Fixed stations keep their surveyed position.
+
+A station a repair flies again (:meth:`LiveNetwork.suspend_station`) has its samples dropped
+and none taken while it flies; when it lands it is registered again at its new position
+(``add_station``), and until a solve from that registration comes back it is at it.
 """
 
 from __future__ import annotations
@@ -198,6 +202,7 @@ class StationRanges:
         self._next = np.zeros(0, dtype=np.intp)  # ring slot the next sample overwrites
         self.samples = 0  # every sample taken
         self.frames = 0  # frames from registered stations
+        self.off: set[int] = set()  # stations in flight again: none of their ranges taken
 
     def add_station(self, node: int) -> int:
         """Station index of ``node`` (registered now if new)."""
@@ -226,13 +231,13 @@ class StationRanges:
     def on_frame(self, frame: NodeFrame) -> int:
         """Take the frame's ranges between registered stations; returns how many."""
         a = self.index.get(frame.id)
-        if a is None:
+        if a is None or a in self.off:
             return 0
         self.frames += 1
         taken = 0
         for node in frame.nodes:
             b = self.index.get(node.id)
-            if b is None or b == a or not math.isfinite(node.dis_m):
+            if b is None or b == a or b in self.off or not math.isfinite(node.dis_m):
                 continue
             row = self._row(a, b)
             slot = self._next[row]
@@ -242,6 +247,17 @@ class StationRanges:
             taken += 1
         self.samples += taken
         return taken
+
+    def suspend(self, k: int) -> None:
+        """Station ``k`` moves: forget its samples and take none until :meth:`resume`."""
+        self.off.add(k)
+        n = len(self.pair_row)
+        rows = np.flatnonzero((self._pairs[:n] == k).any(axis=1))
+        self._range[rows] = np.nan
+        self._next[rows] = 0
+
+    def resume(self, k: int) -> None:
+        self.off.discard(k)
 
     def rings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pairs (P, 2), ranges (P, R), hints (P, R)): copies, a plain memcpy, since this
@@ -284,16 +300,45 @@ class LiveNetwork:
     ) -> bool:
         """A station registered at ``position`` (x, y) m; ``fixed`` for a start-box one;
         ``prior_sigma_m`` the σ per axis of that position (None: the network's default).
-        Returns False if the node was registered already (nothing changes)."""
-        if int(node) in self.ranges.index:
-            return False
+        Returns False if the node was registered already (nothing changes), unless it was
+        suspended (it flew again): then it is registered again here, from new ranges only."""
+        k = self.ranges.index.get(int(node))
+        sigma = self.prior_sigma_m if prior_sigma_m is None else float(prior_sigma_m)
+        if k is not None:
+            if k not in self.ranges.off:
+                return False
+            self.ranges.resume(k)
+            self.registered[k] = np.asarray(position, dtype=float)[:2].copy()
+            self.fixed[k] = bool(fixed)
+            self.prior_sigmas[k] = math.inf if fixed else max(sigma, MIN_PRIOR_SIGMA_M)
+            self._registered_since = True
+            return True
         self.ranges.add_station(node)
         self.registered.append(np.asarray(position, dtype=float)[:2].copy())
         self.fixed.append(bool(fixed))
-        sigma = self.prior_sigma_m if prior_sigma_m is None else float(prior_sigma_m)
         self.prior_sigmas.append(math.inf if fixed else max(sigma, MIN_PRIOR_SIGMA_M))
         self._registered_since = True
         return True
+
+    def suspend_station(self, node: int) -> None:
+        """Station ``node`` takes off again (a repair flies it): its ranges no longer hold, so
+        they are dropped and none is taken until it registers again (:meth:`add_station`).
+        A node that is no station is ignored."""
+        k = self.ranges.index.get(int(node))
+        if k is not None:
+            self.ranges.suspend(k)
+
+    def _current(self, k: int) -> bool:
+        """The latest solution answers for station ``k``: solved from its registration now
+        (a station registered again since was not), and usable."""
+        s = self.solution
+        return (
+            s is not None
+            and k < len(s.nodes)
+            and bool(s.usable[k])
+            and k not in self.ranges.off
+            and np.array_equal(s.registered[k], self.registered[k])
+        )
 
     def on_frame(self, frame: NodeFrame) -> int:
         if math.isfinite(frame.time_s):
@@ -327,6 +372,9 @@ class LiveNetwork:
             initial = np.full((k, 2), np.nan)
             done = len(self.solution.nodes)
             initial[:done] = self.solution.positions
+            # A station registered again since starts from its new prior, not its old place.
+            moved = ~(self.solution.registered == registered[:done]).all(axis=1)
+            initial[:done][moved] = np.nan
         pairs, ring_m, ring_nlos = self.ranges.rings()
         return SolveRequest(
             time_s=self.time_s,
@@ -360,9 +408,8 @@ class LiveNetwork:
     def anchor_position(self, node: int) -> np.ndarray:
         """Where the tag tracker puts station ``node``: solved if usable, else registered."""
         k = self.ranges.index[int(node)]
-        s = self.solution
-        if s is not None and k < len(s.nodes) and s.usable[k]:
-            return s.positions[k].copy()
+        if self._current(k):
+            return self.solution.positions[k].copy()
         return self.registered[k].copy()
 
     def anchor(self, node: int) -> tuple[np.ndarray, tuple[float, float, float]] | None:
@@ -370,10 +417,10 @@ class LiveNetwork:
         vehicles' UWB aiding: solved with its solve's covariance when usable, else registered
         with its prior σ² I (0 for a fixed one); None for a node that is not a station."""
         k = self.ranges.index.get(int(node))
-        if k is None:
+        if k is None or k in self.ranges.off:  # in flight again: no anchor
             return None
         s = self.solution
-        if s is not None and k < len(s.nodes) and s.usable[k]:
+        if self._current(k):
             c = s.covariance[k]
             return s.positions[k], (float(c[0, 0]), float(c[0, 1]), float(c[1, 1]))
         var = 0.0 if self.fixed[k] else self.prior_sigmas[k] ** 2

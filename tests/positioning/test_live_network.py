@@ -242,3 +242,31 @@ def test_each_station_carries_its_own_prior_sigma_into_the_solve() -> None:
     xy, cov = net.anchor(4)
     assert xy.tolist() == [5.0, 5.0] and cov == pytest.approx((0.0144, 0.0, 0.0144))
     assert net.anchor(1)[1] == (0.0, 0.0, 0.0) and net.anchor(99) is None
+
+
+def test_a_station_flown_again_is_dropped_and_registered_anew(open_floor: World) -> None:
+    """A repair flies a landed station again: its samples go, none are taken while it flies,
+    it is no anchor; landed again, it is registered at its new position, and the old solve
+    no longer answers for it (nor warm-starts it)."""
+    truth, registered = _scenario(open_floor, 4, seed=3)
+    net, engine = _collect(open_floor, truth, registered, 4.0, seed=3)
+    net.accept(solve(net.request()))
+    k, node = 4, 5  # a free station
+    assert net.anchor(node) is not None
+    net.suspend_station(node)
+    net.suspend_station(99)  # no station: nothing to do
+    decoder = NlinkDecoder()
+    for step in range(round(1.0 / engine.tick_s)):  # it still reports (in flight)
+        t = 4.0 + step * engine.tick_s
+        for frame in decoder.feed(engine.step(t), rx_time=t):
+            net.on_frame(frame)
+    pairs, ring, _ = net.ranges.rings()
+    with_k = (pairs == k).any(axis=1)
+    assert not np.isfinite(ring[with_k]).any() and np.isfinite(ring[~with_k]).any()
+    assert net.anchor(node) is None
+    assert not net.add_station(node - 1, registered[k - 1], fixed=False)  # not suspended
+    moved = registered[k] + np.array([1.0, 0.0])
+    assert net.add_station(node, moved, fixed=False)
+    np.testing.assert_array_equal(net.anchor_position(node), moved)
+    request = net.request()
+    assert np.isnan(request.initial[k]).all() and np.isfinite(request.initial[k - 1]).all()
