@@ -179,7 +179,7 @@ class UwbSilence:
         self.station = sysid is None  # the first flown station, chosen when it lands
         self.at_s = at_s
         self.silenced: int | None = None  # the node, once off
-        self._triggered: float | None = None  # simulated time of the trigger
+        self._triggered = False  # SIGUSR1 came (when at_s is None)
         self._rested: float | None = None  # when the chosen station came to rest
         self._flew: np.ndarray | None = None
 
@@ -203,8 +203,7 @@ class UwbSilence:
 
     def trigger(self) -> None:
         """Switch the module off now (``at_s`` None): the next console step does it."""
-        if self._triggered is None:
-            self._triggered = -math.inf
+        self._triggered = True
 
     def off(self, t: float, fleet: Fleet, resting: np.ndarray) -> int | None:
         """The node switched off at simulated time ``t`` (None while none is); ``resting``
@@ -223,7 +222,7 @@ class UwbSilence:
         who = self.sysid
         if who is None or start is None:
             return None
-        due = self._triggered is not None if self.at_s is None else t - start >= self.at_s
+        due = self._triggered if self.at_s is None else t - start >= self.at_s
         if due:
             self.silenced = who
             print(f"sim_vehicle: UWB module of sysid {who} off at t = {t:.1f} s", flush=True)

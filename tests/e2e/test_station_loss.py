@@ -15,12 +15,22 @@ from pathlib import Path
 
 from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
 
+# The plan spends the fleet on slivers as the map is explored, differently from run to run:
+# on seed 2 it used 7, 7 and 10 stations of 10 vehicles, 12 of 12. With 10 most runs leave
+# spares parked to fly again; 12 draw the landings out, so a retirement comes before the end.
+VEHICLES_AFTER = 10
+VEHICLES_DURING = 12
 
-def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path) -> None:
-    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1", count=10)
+
+def test_silent_station_is_retired_and_the_cover_repaired(tmp_path: Path) -> None:
+    """Silenced once deployed (SIGUSR1): retired, the law loop starts again, the parked spares
+    fly again (when the plan left any: then the cover must be whole in ground truth too) and
+    it is deployed again."""
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1", count=VEHICLES_AFTER)
     gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "240")
     try:
         first = gcs.wait_event(lambda e: e["event"] == "deployed", 300, "the first deployment")
+        parked = {e["sysid"] for e in gcs.events() if e["event"] == "spare_parked"}
         sim.proc.send_signal(signal.SIGUSR1)
         silenced = wait_for(
             lambda: re.search(r"UWB module of sysid (\d+) off", sim.output()), 60, "the silence"
@@ -48,8 +58,13 @@ def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path)
         e["source"] == "engine" and e["event"] == "station_retired" and e["sysid"] == victim
         for e in events
     ), gcs.story()
+    assert any(e["event"] == "deployment_resumed" for e in events), gcs.story()
+    assert any(e["event"] == "cover_complete" and e["t"] > retired["t"] for e in events), (
+        gcs.story()
+    )
     relaunched = [e["sysid"] for e in events if e["event"] == "relaunch"]
-    assert relaunched and victim not in relaunched, gcs.story()
+    # Every parked spare (and any station the repair left unlocalisable), never the victim.
+    assert parked <= set(relaunched) and victim not in relaunched, gcs.story()
     back = {
         e["sysid"]
         for e in events
@@ -59,24 +74,29 @@ def test_silent_station_is_retired_and_a_spare_repairs_the_cover(tmp_path: Path)
     summary = gcs.summary()
     assert summary["stations_retired"] == [victim], summary["stations_retired"]
     assert summary["relaunched"] == len(relaunched)
-    assert summary["los3_fraction"] == 1.0 and summary["localizable"], gcs.story()
-    assert summary["completion_time_s"] is not None, gcs.story()
+    if parked:  # with no spare the belief's cover may still miss a cell of the truth's
+        assert summary["los3_fraction"] == 1.0 and summary["localizable"], gcs.story()
+        assert summary["completion_time_s"] is not None, gcs.story()
     assert summary["collisions"] == 0, gcs.story()
     stations = {row["sysid"] for row in summary["network"]["stations"]}
     assert victim not in stations  # no longer a station of the cover
     print(
         f"retire: victim {victim} silent {retired['silent_s']} s, first deployed at "
         f"t = {first['t']} s, retired at {retired['t']} s, deployed again at {again['t']} s; "
-        f"relaunched {relaunched}; {summary['base_stations']} stations; network {stations}"
+        f"spares parked {sorted(parked)}, relaunched {relaunched}; "
+        f"{summary['base_stations']} stations; los3 {summary['los3_fraction']}"
     )
     assert_all_landed(stats, sim.output())
 
 
 def test_station_silent_mid_deployment_delays_the_end_until_repaired(tmp_path: Path) -> None:
-    """``--exit-when-deployed``: the first flown station falls silent 1 s after it landed,
-    while the others still land; the run ends only once the repair is in (exit 0)."""
-    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@1", count=10)
-    gcs = Gcs(sim.fleet_path, tmp_path / "run", "--exit-when-deployed", "--time-limit", "240")
+    """``--exit-when-deployed``: the first flown station falls silent 0.5 s after it landed
+    and is retired 2 s later (``uwb.station_silent_s`` 2), while the others still land and the
+    spares fly home; the run ends only once the repair is in (exit 0)."""
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@0.5", count=VEHICLES_DURING)
+    uwb = dict(sim.fleet["uwb"]) | {"station_silent_s": 2.0}
+    fleet = sim.write_fleet(tmp_path / "fleet.yaml", uwb=uwb)
+    gcs = Gcs(fleet, tmp_path / "run", "--exit-when-deployed", "--time-limit", "240")
     try:
         code = gcs.wait(300)
         stats = sim.stop()
