@@ -127,6 +127,13 @@ class TagPositioning:
         self.anchors[int(node)] = np.asarray(list(position)[:2], dtype=float)
         self.anchor_cov[int(node)] = tuple(float(c) for c in covariance)
 
+    def remove_anchor(self, node: int) -> None:
+        """A base station retired (its module silent): its ranges count no more."""
+        self.anchors.pop(int(node), None)
+        self.anchor_cov.pop(int(node), None)
+        for state in self.tags.values():
+            state.latest.pop(int(node), None)
+
     def _floor_range(self, r: float) -> float:
         return math.sqrt(max(r * r - self.dz2, 0.0))
 
