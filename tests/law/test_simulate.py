@@ -65,6 +65,24 @@ def test_a_fleet_too_small_for_the_floor_never_reports_cover():
 
 
 @pytest.mark.slow
+def test_spares_beyond_the_home_slots_land_where_they_hold() -> None:
+    """Twelve vehicles on `small`: more spares than the start box has free slots. Those left
+    without one hold where they are and land there once the cover is met; left exploring they
+    hovered over the explored floor until the time limit (seen over MAVLink)."""
+    world = load_world("small")
+    result = simulate(world, seed=1, uavs=12)
+    summary = result.summary
+    _assert_deployed(summary, world.spec.vehicle.body_radius_m)
+    events = result.engine.events
+    in_place = [e for e in events if e.kind == "spare_return" and e.detail.get("in_place")]
+    assert in_place, "no spare was left without a home slot: the case is not exercised"
+    assert summary["settled_time_s"] is not None
+    assert summary["simulated_time_s"] < world.spec.time_limit_s - 30
+    assert summary["spares_parked"] + summary["base_stations"] == 12
+    landed = {e.uav for e in events if e.kind == "spare_parked"}
+    assert {e.uav for e in in_place} <= landed
+
+
 def test_paper_deploys_to_full_cover_with_spares_home():
     world = load_world("paper")
     result = simulate(world, seed=1)
@@ -251,7 +269,7 @@ def test_uavs_regained_after_the_plan_go_home_each_to_a_slot_of_its_own() -> Non
     for victim in victims:
         assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
         assert any(e.uav == victim for e in returns)
-    slots = [tuple(e.detail["slot"]) for e in returns]
+    slots = [tuple(e.detail["slot"]) for e in returns if e.detail["slot"] is not None]
     assert len(set(slots)) == len(slots), slots
 
 
