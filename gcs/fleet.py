@@ -159,6 +159,13 @@ class FleetFile(_Strict):
     )
     max_stagger_s: float = Field(5.0, ge=0, description="Longest launch stagger in all, s")
     min_battery_percent: float = Field(30.0, ge=0, le=100, description="Preflight: if reported")
+    station_min_battery_percent: float = Field(
+        15.0,
+        ge=0,
+        le=100,
+        description="A base station reporting this much charge or less is retired and "
+        "replaced while it still works, % (PX4's BAT_LOW_THR default)",
+    )
     response_lag_s: float = Field(
         0.0,
         ge=0,

@@ -19,7 +19,9 @@ simulated clock (``--speedup`` included). The fleet file then names it in its ``
 ``--uwb-silence SYSID@S`` switches one vehicle's module off at simulated time S (it sends
 nothing and answers no one's ranging); ``station@S`` does so to the first vehicle that lands
 after flying (a flown base station), S after it came to rest; ``SYSID@usr1`` and
-``station@usr1`` when the process gets SIGUSR1.
+``station@usr1`` when the process gets SIGUSR1 (``sim_vehicle.faults``). ``--battery-fault``,
+with the same forms, fails one vehicle's battery (``sim_vehicle.battery``): its autopilot
+reports it critical from then on.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import signal
 import sys
@@ -39,6 +40,7 @@ import yaml
 
 from sim_vehicle.app import Simulator
 from sim_vehicle.autopilots import FLAVORS
+from sim_vehicle.faults import FaultTrigger
 from sim_vehicle.fleet import Fleet
 from sim_vehicle.links import Faults, Link, make_link
 from sim_vehicle.protocol import SignatureGate, SigningKeyError, load_signing_key
@@ -112,9 +114,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--uwb-silence",
         metavar="SYSID@S|station@S|SYSID@usr1|station@usr1",
-        type=UwbSilence.parse,
+        type=FaultTrigger.parse,
         help="fault: one vehicle's UWB module falls silent, at simulated time S, or S after "
         "the first vehicle that flew comes to rest on the floor (station@S); @usr1: on SIGUSR1",
+    )
+    p.add_argument(
+        "--battery-fault",
+        metavar="SYSID@S|station@S|SYSID@usr1|station@usr1",
+        type=FaultTrigger.parse,
+        help="fault: one vehicle's battery fails (a damaged cell: 4 %% left, one cell's "
+        "voltage gone) and its autopilot reports it critical; whom and when as --uwb-silence",
     )
     p.add_argument(
         "--ideal",
@@ -165,79 +174,16 @@ def fleet_document(
     return doc
 
 
-class UwbSilence:
-    """A fault: one vehicle's UWB module switched off (no frames, no ranges to it).
-
-    Who: a system id, or ``station``: the first vehicle that came to rest on the floor, motors
-    off, after it flew (a flown base station). When: ``at_s`` simulated seconds from the start
-    (for ``station``: from when it came to rest), or, with ``at_s`` None, when
-    :meth:`trigger` is called (the CLI's SIGUSR1).
-    """
-
-    def __init__(self, sysid: int | None, at_s: float | None) -> None:
-        self.sysid = sysid
-        self.station = sysid is None  # the first flown station, chosen when it lands
-        self.at_s = at_s
-        self.silenced: int | None = None  # the node, once off
-        self._triggered = False  # SIGUSR1 came (when at_s is None)
-        self._rested: float | None = None  # when the chosen station came to rest
-        self._flew: np.ndarray | None = None
-
-    @classmethod
-    def parse(cls, text: str) -> UwbSilence:
-        who, sep, when = text.partition("@")
-        try:
-            at_s = None if when == "usr1" else float(when)
-            sysid = None if who == "station" else int(who)
-        except ValueError:
-            sep = ""
-        if (
-            not sep
-            or (at_s is not None and not (math.isfinite(at_s) and at_s >= 0))
-            or (sysid is not None and sysid < 1)
-        ):
-            raise argparse.ArgumentTypeError(
-                f"{text!r}: expected SYSID@S, station@S, SYSID@usr1 or station@usr1"
-            )
-        return cls(sysid, at_s)
-
-    def trigger(self) -> None:
-        """Switch the module off now (``at_s`` None): the next console step does it."""
-        self._triggered = True
-
-    def off(self, t: float, fleet: Fleet, resting: np.ndarray) -> int | None:
-        """The node switched off at simulated time ``t`` (None while none is); ``resting``
-        per vehicle: on the floor, motors off."""
-        if self.silenced is not None:
-            return self.silenced
-        if self._flew is None:
-            self._flew = np.zeros(fleet.count, dtype=bool)
-        self._flew |= ~fleet.on_ground_mask()  # airborne once: armed on the floor is not
-        start = 0.0
-        if self.station:
-            landed = np.flatnonzero(self._flew & resting)
-            if self._rested is None and landed.size:  # the first flown station, kept
-                self.sysid, self._rested = int(fleet.sysids[landed[0]]), t
-            start = self._rested
-        who = self.sysid
-        if who is None or start is None:
-            return None
-        due = self._triggered if self.at_s is None else t - start >= self.at_s
-        if due:
-            self.silenced = who
-            print(f"sim_vehicle: UWB module of sysid {who} off at t = {t:.1f} s", flush=True)
-        return self.silenced
-
-
 class FleetUwbNodes:
     """The console's nodes: every vehicle (node id = system id) and the scenario's tags.
 
     A vehicle reports as an anchor once it rests on the floor with its motors off, as a plain
     node otherwise; its module sits ``BASE_HEIGHT_M`` above the airframe's position. A module
-    switched off (:class:`UwbSilence`) is left out: it neither reports nor is ranged.
+    switched off (``--uwb-silence``, a :class:`FaultTrigger`) is left out: it neither
+    reports nor is ranged.
     """
 
-    def __init__(self, fleet: Fleet, world: World, silence: UwbSilence | None = None) -> None:
+    def __init__(self, fleet: Fleet, world: World, silence: FaultTrigger | None = None) -> None:
         self.fleet = fleet
         self.silence = silence
         self.tags = {t.node_id: TagWalk(t.path, t.speed_m_s, t.loop) for t in world.spec.tags}
@@ -249,7 +195,12 @@ class FleetUwbNodes:
         fleet = self.fleet
         pos = fleet.pos.copy()
         anchored = fleet.on_ground_mask() & ~fleet.motors
-        off = self.silence.off(t, fleet, anchored) if self.silence is not None else None
+        off = None
+        if self.silence is not None:
+            was = self.silence.hit
+            off = self.silence.fired(t, fleet, anchored)
+            if off is not None and was is None:
+                print(f"sim_vehicle: UWB module of sysid {off} off at t = {t:.1f} s", flush=True)
         states = {
             int(sysid): NodeState(
                 Role.ANCHOR if anchored[i] else Role.NODE,
@@ -287,8 +238,9 @@ class SimVehicleApp:
         silence = args.uwb_silence
         if silence is not None and not args.uwb:
             raise ValueError("--uwb-silence needs the UWB console (--uwb)")
-        if silence is not None and not silence.station and silence.sysid > args.count:
-            raise ValueError(f"--uwb-silence: no vehicle with sysid {silence.sysid}")
+        for option, fault in (("--uwb-silence", silence), ("--battery-fault", args.battery_fault)):
+            if fault is not None and not fault.station and fault.sysid > args.count:
+                raise ValueError(f"{option}: no vehicle with sysid {fault.sysid}")
         self.args = args
         self.world = load_world(args.scenario)
         self.key = load_signing_key(args.signing_key) if args.signing_key else None
@@ -320,7 +272,23 @@ class SimVehicleApp:
             self.fleet_extras["speedup"] = args.speedup
         if args.uwb:
             self._add_uwb_console(args)
+        if args.battery_fault is not None:
+            self._add_battery_fault(args.battery_fault)
         self._warm_up()
+
+    def _add_battery_fault(self, fault: FaultTrigger) -> None:
+        """Check the battery fault's trigger once a simulated second; fail the pack it hits."""
+        fleet = self.fleet
+
+        def check(t: float) -> None:
+            if fault.hit is not None:
+                return
+            sysid = fault.fired(t, fleet, fleet.on_ground_mask() & ~fleet.motors)
+            if sysid is not None:
+                fleet.vehicles[list(fleet.sysids).index(sysid)].fail_battery()
+                print(f"sim_vehicle: battery of sysid {sysid} failed at t = {t:.1f} s", flush=True)
+
+        self.simulator.add_periodic(1.0, check)
 
     def _warm_up(self) -> None:
         """Load (on a fresh machine: compile) every compiled kernel before the clock starts.
@@ -370,8 +338,9 @@ class SimVehicleApp:
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        if self.args.uwb_silence is not None:
-            loop.add_signal_handler(signal.SIGUSR1, self.args.uwb_silence.trigger)
+        triggers = [f for f in (self.args.uwb_silence, self.args.battery_fault) if f is not None]
+        if triggers:
+            loop.add_signal_handler(signal.SIGUSR1, lambda: [f.trigger() for f in triggers])
         sim = self.simulator
         try:
             await sim.open()

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from sim_vehicle.battery import Battery
 from sim_vehicle.params import ParamDef, ParamTable
 from sim_vehicle.protocol import Encoder, FieldLayout, mavlink
 
@@ -57,6 +58,7 @@ SENSORS = (
     | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | M.MAV_SYS_STATUS_AHRS
     | M.MAV_SYS_STATUS_PREARM_CHECK
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
 )
 POSITION_SENSORS = (
     M.MAV_SYS_STATUS_SENSOR_GPS
@@ -118,6 +120,7 @@ class Vehicle:
         self.last_gcs_t = -math.inf
         self.gcs_lost = False
         self.failsafe: str | None = None
+        self.battery = Battery()
         self.failsafe_action: tuple[float, Callable[[], None]] | None = None
         self._last_text: dict[str, float] = {}
         # Counters for the summary.
@@ -272,7 +275,7 @@ class Vehicle:
 
     def send_heartbeat(self) -> None:
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        if self.failsafe:
+        if self.failsafe or self.battery.critical:
             status = M.MAV_STATE_CRITICAL
         self.send(
             M.MAVLink_heartbeat_message(
@@ -286,13 +289,36 @@ class Vehicle:
         )
 
     def send_sys_status(self) -> None:
-        ok = self.position_valid(self.fleet.time)
+        now = self.fleet.time
+        ok = self.position_valid(now)
         health = SENSORS if ok else SENSORS & ~POSITION_SENSORS
+        battery = self.battery
+        battery.update(now, not self.fleet.on_ground(self.index), self.armed)
+        if battery.critical:
+            health &= ~M.MAV_SYS_STATUS_SENSOR_BATTERY
         self.send(
             M.MAVLink_sys_status_message(
-                SENSORS, SENSORS, health, 100, 16000, 500, 90, 0, 0, 0, 0, 0, 0
+                SENSORS,
+                SENSORS,
+                health,
+                100,
+                battery.voltage_mv,
+                battery.current_ca,
+                battery.remaining_percent,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
             )
         )
+
+    def fail_battery(self) -> None:
+        """A battery fault (``--battery-fault``): reported critical from now on."""
+        self.battery.fail()
+        self.events.append(f"{self.fleet.time:.2f}s battery fault")
+        self.text(M.MAV_SEVERITY_CRITICAL, "Battery critical: failure detected")
 
     def landed_state(self) -> int:
         on_ground = self.fleet.on_ground(self.index)

@@ -170,6 +170,7 @@ class LawLoop:
                 )
                 self.positioning.set_anchor(node, *self.network_solver.network.anchor(node))
                 self.silence.watch(node, self.clock.now())
+                self.station_faults.watch(slot.sysid)
             self.run_dir.write_json(
                 "base_stations.json", stations_doc(out, self.uavs, self.network_solver.network)
             )

@@ -257,6 +257,7 @@ class VehicleLifecycle:
         landing at home, or a station no longer localisable): take it off as at launch."""
         node = slot.entry.uwb_node
         self.silence.forget(node)
+        self.station_faults.forget(slot.sysid)
         self.positioning.remove_anchor(node)  # a station that flies again is no anchor
         self.network_solver.network.suspend_station(node)  # nor are its ranges any more
         self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")

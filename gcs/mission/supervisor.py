@@ -19,7 +19,8 @@
    (``gcs.network_service``, in a worker thread), and the tag tracker's anchors move to the
    solved positions;
 7. a station whose UWB module falls silent for ``uwb.station_silent_s`` while the others
-   report is retired (``gcs.station_silence``): the engine repairs the cover, and the landed
+   report (``gcs.station_silence``), or whose vehicle reports a critical battery or a fault
+   (``gcs.station_faults``), is retired: the engine repairs the cover, and the landed
    spares it flies again are armed, taken off and handed to velocity control as at launch;
 8. once the cover objective is met the engine sends the spares home and lands them; the
    mission keeps positioning tags until stopped (or ends, with ``exit_when_deployed``); a
@@ -83,6 +84,7 @@ from ..positioning.live_network import LiveNetwork
 from ..response import ResponseIdentifier
 from ..safety import SetpointSafety
 from ..scenario import Mission
+from ..station_faults import StationFaults
 from ..station_silence import StationSilence
 from ..tags import TagPositioning, UwbFeed
 from .documents import run_info, run_summary, stations_doc
@@ -158,6 +160,7 @@ class Supervisor(
         )
         self.uwb: UwbFeed | None = None
         self.silence = StationSilence(uwb.station_silent_s)  # stations whose module went quiet
+        self.station_faults = StationFaults(fleet.station_min_battery_percent)
         self.stations_retired: list[int] = []  # engine indices, in order
         self.relaunches = 0
         self.output: TickOutput | None = None

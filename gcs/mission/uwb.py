@@ -1,5 +1,5 @@
 """The UWB side of the mission: the firefighter tag feed, the network solve's answers and
-the stations that fall silent.
+the stations that stop serving (a silent module, a critical battery, a vehicle's fault).
 
 Every UWB frame goes to the network solve (``gcs.network_service``), to the vehicles' aiding
 and to the tag tracker; a solve that comes back moves the tracker's anchors to the solved
@@ -16,6 +16,7 @@ import logging
 from uwb_driver import UwbError
 
 from ..positioning.live_network import LiveSolution
+from ..station_faults import reports_of
 from ..tags import UwbFeed
 from .slots import MissionError
 
@@ -60,23 +61,41 @@ class UwbPositioning:
             raise MissionError(f"uwb: {exc}") from None
         self.log_event("gcs", "uwb_open", None, url=uwb.url, protocol=uwb.protocol)
 
-    def _check_silent_stations(self) -> None:
-        """Retire the stations whose module fell silent: the engine hears of it at this tick."""
+    def _check_stations(self) -> None:
+        """Retire the stations whose module fell silent, or whose vehicle reports a critical
+        battery or a fault: the engine hears of it at this tick."""
+        t = self.clock.now()
+        by_sysid = {s.sysid: s for s in self.uavs}
+        for sysid in list(self.station_faults.watched):
+            slot = by_sysid[sysid]
+            reports = reports_of(self.sys_status.get(sysid), slot.vehicle.telemetry.system_status)
+            self.station_faults.report(sysid, t, **reports)
+        for sysid, reason, detail in self.station_faults.failing(t):
+            what = (
+                f"its battery is critical ({detail['battery_percent']} %)"
+                if reason == "battery_critical"
+                else f"its autopilot reports a fault (state {detail['system_status']})"
+            )
+            self._retire_station(by_sysid[sysid], reason, what, **detail)
         if self.uwb is None:  # no feed, no silence to judge
             return
         by_node = {s.entry.uwb_node: s for s in self.uavs}
-        for node, quiet in self.silence.silent(self.clock.now()):
-            slot = by_node[node]
-            self.stations_retired.append(slot.uav)
-            self.positioning.remove_anchor(node)  # no tag range to it can come; none is used
-            self._pending_retired.append((slot.uav, "uwb_silent"))
-            self.log_event(
-                "gcs", "station_retired", slot.sysid, reason="uwb_silent", silent_s=round(quiet, 2)
-            )
-            self.say(
-                f"gcs run: base station sysid {slot.sysid} retired: its UWB module silent for "
-                f"{quiet:.1f} s; repairing the cover"
-            )
+        for node, quiet in self.silence.silent(t):
+            self._retire_station(
+                by_node[node], "uwb_silent", f"its UWB module silent for {quiet:.1f} s",
+                silent_s=round(quiet, 2),
+            )  # fmt: skip
+
+    def _retire_station(self, slot, reason: str, what: str, **detail) -> None:
+        """Take a station out of service: no anchor for the tags, the engine repairs."""
+        node = slot.entry.uwb_node
+        self.silence.forget(node)
+        self.station_faults.forget(slot.sysid)
+        self.stations_retired.append(slot.uav)
+        self.positioning.remove_anchor(node)  # it will not serve the tags any more
+        self._pending_retired.append((slot.uav, reason))
+        self.log_event("gcs", "station_retired", slot.sysid, reason=reason, **detail)
+        self.say(f"gcs run: base station sysid {slot.sysid} retired: {what}; repairing the cover")
 
     def _on_network_solution(self, solution: LiveSolution, seconds: float) -> None:
         """A solve is back (loop thread): move the tracker's anchors, log it."""

@@ -62,7 +62,7 @@ class FleetWatch:
                     streaming=len(self.net.streamer),
                 )  # fmt: skip
                 window_start, max_lag, ticks0 = now, 0.0, ticks
-            self._check_silent_stations()
+            self._check_stations()
             if self._pending_retired and self._law_task.done() and self.outcome is None:
                 # Deployed, positioning tags: the engine must fly the repair.
                 self.say("gcs run: a station was retired after deployment; flying the repair")

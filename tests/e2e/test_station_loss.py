@@ -1,10 +1,12 @@
-"""A base station's UWB module falls silent: the GCS retires it, the engine repairs the cover
-(with parked spares taken off again), and everything ends on the floor. Once deployed (the
-law loop starts again), and mid-deployment with ``--exit-when-deployed``.
+"""A base station's UWB module falls silent, or its battery fails: the GCS retires it, the
+engine repairs the cover (with parked spares taken off again), and everything ends on the
+floor. Once deployed (the law loop starts again), and mid-deployment with
+``--exit-when-deployed``.
 
 Real processes on real sockets: sim_vehicle (its UWB console switches the first flown
 station's module off: ``--uwb-silence station@usr1`` on SIGUSR1, ``station@S`` S after it
-landed) and ``gcs run``.
+landed; ``--battery-fault station@usr1`` fails its battery, which its autopilot then reports
+critical in SYS_STATUS and HEARTBEAT) and ``gcs run``.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import re
 import signal
 from pathlib import Path
+
+import pytest
 
 from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
 
@@ -22,19 +26,26 @@ VEHICLES_AFTER = 10
 VEHICLES_DURING = 12
 
 
-def test_silent_station_is_retired_and_the_cover_repaired(tmp_path: Path) -> None:
-    """Silenced once deployed (SIGUSR1): retired, the law loop starts again, the parked spares
-    fly again (when the plan left any: then the cover must be whole in ground truth too) and
-    it is deployed again."""
-    sim = Sim(tmp_path / "sim", "--seed", 2, "--uwb-silence", "station@usr1", count=VEHICLES_AFTER)
+# fault option, what sim_vehicle prints when it strikes, the GCS's reason
+FAULTS = {
+    "uwb_silent": ("--uwb-silence", r"UWB module of sysid (\d+) off"),
+    "battery_critical": ("--battery-fault", r"battery of sysid (\d+) failed"),
+}
+
+
+@pytest.mark.parametrize("reason", FAULTS)
+def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason: str) -> None:
+    """Silenced, or its battery failed, once deployed (SIGUSR1): retired, the law loop starts
+    again, the parked spares fly again (when the plan left any: then the cover must be whole
+    in ground truth too) and it is deployed again."""
+    option, struck = FAULTS[reason]
+    sim = Sim(tmp_path / "sim", "--seed", 2, option, "station@usr1", count=VEHICLES_AFTER)
     gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "240")
     try:
         first = gcs.wait_event(lambda e: e["event"] == "deployed", 300, "the first deployment")
         parked = {e["sysid"] for e in gcs.events() if e["event"] == "spare_parked"}
         sim.proc.send_signal(signal.SIGUSR1)
-        silenced = wait_for(
-            lambda: re.search(r"UWB module of sysid (\d+) off", sim.output()), 60, "the silence"
-        )
+        silenced = wait_for(lambda: re.search(struck, sim.output()), 60, "the fault")
         victim = int(silenced.group(1))
         retired = gcs.wait_event(
             lambda e: e["event"] == "station_retired" and e["source"] == "gcs", 120, "the retire"
@@ -51,8 +62,11 @@ def test_silent_station_is_retired_and_the_cover_repaired(tmp_path: Path) -> Non
     out = gcs.output()
     assert "Traceback" not in out, out
     assert code == 0, gcs.story()  # stopped after deployment
-    assert retired["sysid"] == victim and retired["reason"] == "uwb_silent", retired
-    assert 5.0 <= retired["silent_s"] < 8.0, retired  # station_silent_s 5, 0.1 s watch period
+    assert retired["sysid"] == victim and retired["reason"] == reason, retired
+    if reason == "uwb_silent":
+        assert 5.0 <= retired["silent_s"] < 8.0, retired  # station_silent_s 5, 0.1 s watch
+    else:
+        assert retired["battery_percent"] == 4, retired  # the failed pack's 4 %
     events = gcs.events()
     assert any(
         e["source"] == "engine" and e["event"] == "station_retired" and e["sysid"] == victim
@@ -81,7 +95,7 @@ def test_silent_station_is_retired_and_the_cover_repaired(tmp_path: Path) -> Non
     stations = {row["sysid"] for row in summary["network"]["stations"]}
     assert victim not in stations  # no longer a station of the cover
     print(
-        f"retire: victim {victim} silent {retired['silent_s']} s, first deployed at "
+        f"retire ({reason}): victim {victim}, first deployed at "
         f"t = {first['t']} s, retired at {retired['t']} s, deployed again at {again['t']} s; "
         f"spares parked {sorted(parked)}, relaunched {relaunched}; "
         f"{summary['base_stations']} stations; los3 {summary['los3_fraction']}"

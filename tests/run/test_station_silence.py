@@ -14,7 +14,8 @@ from gcs.fleet import FleetFileError, load_fleet
 from gcs.station_silence import StationSilence
 from gcs.tags import TagPositioning
 from sim_vehicle.autopilots import FLAVORS
-from sim_vehicle.cli import FleetUwbNodes, UwbSilence
+from sim_vehicle.cli import FleetUwbNodes
+from sim_vehicle.faults import FaultTrigger
 from sim_vehicle.fleet import Fleet
 from sim_vehicle.world import load_world
 
@@ -89,13 +90,13 @@ def test_a_removed_anchor_is_no_longer_used() -> None:
 @pytest.mark.parametrize("text", ["3", "x@1", "3@-1", "0@2", "station@soon", "3@nan"])
 def test_uwb_silence_refuses_bad_specs(text: str) -> None:
     with pytest.raises(argparse.ArgumentTypeError):
-        UwbSilence.parse(text)
+        FaultTrigger.parse(text)
 
 
 def test_uwb_silence_switches_the_first_flown_station_off() -> None:
     world = load_world("small")
     fleet = Fleet(world, FLAVORS["px4"], 4)
-    silence = UwbSilence.parse("station@2")
+    silence = FaultTrigger.parse("station@2")
     nodes = FleetUwbNodes(fleet, world, silence)
     assert set(nodes(0.0)) >= {1, 2, 3, 4}
     fleet.pos[1, 2] = 1.0  # sysid 2 flies ...
@@ -110,7 +111,7 @@ def test_uwb_silence_switches_the_first_flown_station_off() -> None:
 def test_uwb_silence_by_sysid_on_a_signal() -> None:
     world = load_world("small")
     fleet = Fleet(world, FLAVORS["px4"], 3)
-    silence = UwbSilence.parse("3@usr1")
+    silence = FaultTrigger.parse("3@usr1")
     nodes = FleetUwbNodes(fleet, world, silence)
     assert 3 in nodes(10.0)
     silence.trigger()
