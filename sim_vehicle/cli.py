@@ -21,7 +21,8 @@ nothing and answers no one's ranging); ``station@S`` does so to the first vehicl
 after flying (a flown base station), S after it came to rest; ``SYSID@usr1`` and
 ``station@usr1`` when the process gets SIGUSR1 (``sim_vehicle.faults``). ``--battery-fault``,
 with the same forms, fails one vehicle's battery (``sim_vehicle.battery``): its autopilot
-reports it critical from then on.
+reports it critical from then on. ``--kick-station`` pushes one landed vehicle 1.5 m along
+the floor (``Fleet.kick``); it reports and ranges from there.
 """
 
 from __future__ import annotations
@@ -126,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
         "voltage gone) and its autopilot reports it critical; whom and when as --uwb-silence",
     )
     p.add_argument(
+        "--kick-station",
+        metavar="SYSID@S|station@S|SYSID@usr1|station@usr1",
+        type=FaultTrigger.parse,
+        help="fault: one landed vehicle is kicked 1.5 m along the floor (to the first free "
+        "spot around it) and goes on reporting from there; whom and when as --uwb-silence",
+    )
+    p.add_argument(
         "--ideal",
         action="store_true",
         help="no error sources: navigation without drift (vehicle.nav_drift: none) and the "
@@ -172,6 +180,9 @@ def fleet_document(
     if args.signing_key:
         doc["signing"] = {"key_file": str(args.signing_key.resolve())}
     return doc
+
+
+KICK_M = 1.5  # how far --kick-station pushes a landed vehicle
 
 
 class FleetUwbNodes:
@@ -238,7 +249,11 @@ class SimVehicleApp:
         silence = args.uwb_silence
         if silence is not None and not args.uwb:
             raise ValueError("--uwb-silence needs the UWB console (--uwb)")
-        for option, fault in (("--uwb-silence", silence), ("--battery-fault", args.battery_fault)):
+        for option, fault in (
+            ("--uwb-silence", silence),
+            ("--battery-fault", args.battery_fault),
+            ("--kick-station", args.kick_station),
+        ):
             if fault is not None and not fault.station and fault.sysid > args.count:
                 raise ValueError(f"{option}: no vehicle with sysid {fault.sysid}")
         self.args = args
@@ -274,6 +289,8 @@ class SimVehicleApp:
             self._add_uwb_console(args)
         if args.battery_fault is not None:
             self._add_battery_fault(args.battery_fault)
+        if args.kick_station is not None:
+            self._add_kick(args.kick_station)
         self._warm_up()
 
     def _add_battery_fault(self, fault: FaultTrigger) -> None:
@@ -287,6 +304,24 @@ class SimVehicleApp:
             if sysid is not None:
                 fleet.vehicles[list(fleet.sysids).index(sysid)].fail_battery()
                 print(f"sim_vehicle: battery of sysid {sysid} failed at t = {t:.1f} s", flush=True)
+
+        self.simulator.add_periodic(1.0, check)
+
+    def _add_kick(self, fault: FaultTrigger) -> None:
+        """Check the kick's trigger once a simulated second; push the vehicle it hits."""
+        fleet = self.fleet
+
+        def check(t: float) -> None:
+            if fault.hit is not None:
+                return
+            sysid = fault.fired(t, fleet, fleet.on_ground_mask() & ~fleet.motors)
+            if sysid is not None:
+                to = fleet.kick(list(fleet.sysids).index(sysid), KICK_M)
+                print(
+                    f"sim_vehicle: sysid {sysid} kicked to ({to[0]:.2f}, {to[1]:.2f}) at "
+                    f"t = {t:.1f} s",
+                    flush=True,
+                )
 
         self.simulator.add_periodic(1.0, check)
 
@@ -338,7 +373,8 @@ class SimVehicleApp:
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        triggers = [f for f in (self.args.uwb_silence, self.args.battery_fault) if f is not None]
+        a = self.args
+        triggers = [f for f in (a.uwb_silence, a.battery_fault, a.kick_station) if f is not None]
         if triggers:
             loop.add_signal_handler(signal.SIGUSR1, lambda: [f.trigger() for f in triggers])
         sim = self.simulator

@@ -304,6 +304,23 @@ class Fleet:
     def on_ground_mask(self) -> np.ndarray:
         return self.pos[:, 2] <= GROUND_EPS
 
+    def kick(self, i: int, by_m: float) -> np.ndarray:
+        """Push vehicle ``i`` (on the floor) ``by_m`` along it, to the first free spot clear of
+        walls by its body radius, tried in 16 directions from a seeded one; returns where.
+        Where it is if there is none."""
+        start = self.rng.uniform(0.0, 2.0 * math.pi)
+        angles = start + np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
+        spots = self.pos[i, :2] + by_m * np.column_stack([np.cos(angles), np.sin(angles)])
+        ok = self.world.is_free(spots) & (
+            self.world.clearance(spots) > self.spec.vehicle.body_radius_m
+        )
+        if ok.any():
+            to = spots[np.argmax(ok)]
+            self.pos[i, :2] = to
+            self.tgt_pos[i, :2] = to
+            self.vel[i] = 0.0
+        return self.pos[i, :2].copy()
+
     def position_valid_mask(self, idx: np.ndarray) -> np.ndarray:
         return self.ekf_ready_at[idx] <= self.time
 

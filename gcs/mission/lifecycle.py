@@ -258,6 +258,7 @@ class VehicleLifecycle:
         node = slot.entry.uwb_node
         self.silence.forget(node)
         self.station_faults.forget(slot.sysid)
+        self.station_moved.forget(node)
         self.positioning.remove_anchor(node)  # a station that flies again is no anchor
         self.network_solver.network.suspend_station(node)  # nor are its ranges any more
         self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")

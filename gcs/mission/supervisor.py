@@ -85,6 +85,7 @@ from ..response import ResponseIdentifier
 from ..safety import SetpointSafety
 from ..scenario import Mission
 from ..station_faults import StationFaults
+from ..station_moved import StationMoved
 from ..station_silence import StationSilence
 from ..tags import TagPositioning, UwbFeed
 from .documents import run_info, run_summary, stations_doc
@@ -161,6 +162,8 @@ class Supervisor(
         self.uwb: UwbFeed | None = None
         self.silence = StationSilence(uwb.station_silent_s)  # stations whose module went quiet
         self.station_faults = StationFaults(fleet.station_min_battery_percent)
+        self.station_moved = StationMoved()  # stations whose ranges left their solved places
+        self._moved_checked = -math.inf  # mission time of the last check
         self.stations_retired: list[int] = []  # engine indices, in order
         self.relaunches = 0
         self.output: TickOutput | None = None

@@ -17,10 +17,13 @@ from uwb_driver import UwbError
 
 from ..positioning.live_network import LiveSolution
 from ..station_faults import reports_of
+from ..station_moved import displacement_hint
 from ..tags import UwbFeed
 from .slots import MissionError
 
 log = logging.getLogger(__name__)
+
+MOVED_CHECK_S = 0.5  # mission s between checks of the stations' ranges against the solve
 
 
 class UwbPositioning:
@@ -77,7 +80,7 @@ class UwbPositioning:
                 else f"its autopilot reports a fault (state {detail['system_status']})"
             )
             self._retire_station(by_sysid[sysid], reason, what, **detail)
-        if self.uwb is None:  # no feed, no silence to judge
+        if self.uwb is None:  # no feed, no silence or ranges to judge
             return
         by_node = {s.entry.uwb_node: s for s in self.uavs}
         for node, quiet in self.silence.silent(t):
@@ -85,12 +88,22 @@ class UwbPositioning:
                 by_node[node], "uwb_silent", f"its UWB module silent for {quiet:.1f} s",
                 silent_s=round(quiet, 2),
             )  # fmt: skip
+        if t - self._moved_checked >= MOVED_CHECK_S:
+            self._moved_checked = t
+            network = self.network_solver.network
+            for node, detail in self.station_moved.check(t, network):
+                slot = by_node.get(node)
+                if slot is None or slot.uav in self.stations_retired:
+                    continue
+                network.suspend_station(node)  # its ranges no longer hold where it was solved
+                self._retire_station(slot, "moved", displacement_hint(detail), **detail)
 
     def _retire_station(self, slot, reason: str, what: str, **detail) -> None:
         """Take a station out of service: no anchor for the tags, the engine repairs."""
         node = slot.entry.uwb_node
         self.silence.forget(node)
         self.station_faults.forget(slot.sysid)
+        self.station_moved.forget(node)
         self.stations_retired.append(slot.uav)
         self.positioning.remove_anchor(node)  # it will not serve the tags any more
         self._pending_retired.append((slot.uav, reason))
@@ -104,6 +117,7 @@ class UwbPositioning:
             if node in self.positioning.anchors:  # not a retired one, nor one flown again
                 self.positioning.set_anchor(node, *net.anchor(node))
         self.positioning.range_offset_m = net.range_offset_m
+        self.station_moved.update_references(net)
         if self.aiding is not None:
             self.aiding.range_offset_m = net.range_offset_m
         detail = solution.event()

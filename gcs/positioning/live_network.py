@@ -272,6 +272,24 @@ class StationRanges:
         n = len(self.pair_row)
         return self._pairs[:n].copy(), self._range[:n].copy(), self._nlos[:n].copy()
 
+    def recent(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per pair, over its newest ``count`` samples: (pairs (P, 2), median range (P,) m,
+        share NLOS-hinted (P,), samples (P,)); a pair with none has a NaN median."""
+        n = len(self.pair_row)
+        count = min(count, self.ring)
+        slots = (self._next[:n, None] - 1 - np.arange(count)[None]) % self.ring
+        rows = np.arange(n)[:, None]
+        ranges, nlos = self._range[rows, slots], self._nlos[rows, slots]
+        have = np.isfinite(ranges)
+        samples = have.sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            share = np.where(have, nlos, 0).sum(axis=1) / np.maximum(samples, 1)
+        median = np.full(n, np.nan)
+        some = samples > 0
+        if some.any():
+            median[some] = np.nanmedian(ranges[some], axis=1)
+        return self._pairs[:n].copy(), median, share, samples
+
     @property
     def pairs(self) -> int:
         return len(self.pair_row)

@@ -1,12 +1,13 @@
-"""A base station's UWB module falls silent, or its battery fails: the GCS retires it, the
-engine repairs the cover (with parked spares taken off again), and everything ends on the
-floor. Once deployed (the law loop starts again), and mid-deployment with
+"""A base station's UWB module falls silent, its battery fails or it is kicked away: the GCS
+retires it, the engine repairs the cover (with parked spares taken off again), and everything
+ends on the floor. Once deployed (the law loop starts again), and mid-deployment with
 ``--exit-when-deployed``.
 
 Real processes on real sockets: sim_vehicle (its UWB console switches the first flown
 station's module off: ``--uwb-silence station@usr1`` on SIGUSR1, ``station@S`` S after it
 landed; ``--battery-fault station@usr1`` fails its battery, which its autopilot then reports
-critical in SYS_STATUS and HEARTBEAT) and ``gcs run``.
+critical in SYS_STATUS and HEARTBEAT; ``--kick-station station@usr1`` pushes it 1.5 m, and
+its ranges to the others tell) and ``gcs run``.
 """
 
 from __future__ import annotations
@@ -30,12 +31,13 @@ VEHICLES_DURING = 12
 FAULTS = {
     "uwb_silent": ("--uwb-silence", r"UWB module of sysid (\d+) off"),
     "battery_critical": ("--battery-fault", r"battery of sysid (\d+) failed"),
+    "moved": ("--kick-station", r"sysid (\d+) kicked"),
 }
 
 
 @pytest.mark.parametrize("reason", FAULTS)
 def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason: str) -> None:
-    """Silenced, or its battery failed, once deployed (SIGUSR1): retired, the law loop starts
+    """Silenced, its battery failed or kicked, once deployed (SIGUSR1): retired, the law loop starts
     again, the parked spares fly again (when the plan left any: then the cover must be whole
     in ground truth too) and it is deployed again."""
     option, struck = FAULTS[reason]
@@ -65,8 +67,10 @@ def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason
     assert retired["sysid"] == victim and retired["reason"] == reason, retired
     if reason == "uwb_silent":
         assert 5.0 <= retired["silent_s"] < 8.0, retired  # station_silent_s 5, 0.1 s watch
-    else:
+    elif reason == "battery_critical":
         assert retired["battery_percent"] == 4, retired  # the failed pack's 4 %
+    else:  # kicked 1.5 m: most of its ranges are off by more than 0.5 m
+        assert retired["links_bad"] >= 2 and retired["median_residual_m"] > 0.5, retired
     events = gcs.events()
     assert any(
         e["source"] == "engine" and e["event"] == "station_retired" and e["sysid"] == victim
