@@ -238,6 +238,8 @@ class DeploymentEngine(StationRepair):
         self.plan_complete = False
         self.cover_time: float | None = None
         self.fleet_short = False  # the plan ran out of vehicles before the cover
+        self.reserve_released = False  # the plan needed the held-back spares (reserve_spares)
+        self._held = 0  # spares the plan under way holds back
         self._traversable = np.zeros(self.belief.shape, dtype=bool)
         self._graph: PathGraph | None = None
         self._last_refresh = -math.inf
@@ -892,8 +894,12 @@ class DeploymentEngine(StationRepair):
                 for uav in np.nonzero(HOME_BOUND[self.code])[0]:
                     self._relaunch(int(uav))
                 self.log(t, "repair_plan", vehicles=len(self._available()))
+            self._held = 0 if self._plan_is_repair or self.reserve_released else self._reserve()
             self._planning = self._plan_steps(
-                reachable & self._landable, reachable & self._cramped, len(self._available()), t
+                reachable & self._landable,
+                reachable & self._cramped,
+                max(0, len(self._available()) - self._held),
+                t,
             )
         served = (SiteStatus.REGISTERED, SiteStatus.UNLOCATED)
         outstanding = any(s.status not in served for s in self.planner.sites)
@@ -919,6 +925,10 @@ class DeploymentEngine(StationRepair):
                 return
             self.cover_time = t
             self.log(t, "cover_complete", stations=len(self.planner.sites))
+
+    def _reserve(self) -> int:
+        """Spares the plan holds back: ``reserve_spares``, at most the UAVs still assignable."""
+        return min(self.params.stations.reserve_spares, len(self._available()))
 
     def _plan_steps(
         self, allowed: np.ndarray, cramped: np.ndarray, max_sites: int, t: float
@@ -974,6 +984,13 @@ class DeploymentEngine(StationRepair):
                 self._planning = None
                 self._plans_finished += 1
                 self._assign(t, positions, finished.value)
+                short = self.planner.short_of_vehicles_cells
+                if self._held and short:
+                    # The spares held back are needed for the cover: plan again with them.
+                    self.log(t, "reserve_released", cells_short=short, spares=self._held)
+                    self.reserve_released = True
+                    self._needs_plan = True
+                    self._held = 0
                 if not self.plan_complete:
                     self.plan_complete = True
                     self.log(

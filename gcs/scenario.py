@@ -129,6 +129,12 @@ class StationParams(_Block):
         2.0, gt=0, description="Spacing of spare landing slots (beyond repulsion range), m."
     )
     site_timeout_s: float = Field(90.0, gt=0, description="Give a site up after this, s.")
+    reserve_spares: int = Field(
+        0,
+        ge=0,
+        description="Vehicles the plan holds back as spares for repairs; released to "
+        "it when the cover cannot be met without them.",
+    )
 
 
 class LawParams(_Block):

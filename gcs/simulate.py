@@ -338,6 +338,7 @@ def simulate(
         "uavs": n,
         "spares_parked": int((engine.phase == Phase.PARKED).sum()),
         "short_of_vehicles": engine.fleet_short,
+        "reserve_released": engine.reserve_released,
         "collisions": collisions,
         "boundary_exits": boundary_exits,
         "min_uav_separation_m": round(min_sep, 3) if math.isfinite(min_sep) else None,

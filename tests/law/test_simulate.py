@@ -10,7 +10,7 @@ import pytest
 
 from gcs.deployment import PLAN_STEPS_PER_TICK
 from gcs.simulate import simulate
-from sim_vehicle.world import load_world
+from sim_vehicle.world import World, load_world
 from tests.util import module_command, subprocess_env
 
 SUMMARY_KEYS = {
@@ -81,6 +81,27 @@ def test_spares_beyond_the_home_slots_land_where_they_hold() -> None:
     assert summary["spares_parked"] + summary["base_stations"] == 12
     landed = {e.uav for e in events if e.kind == "spare_parked"}
     assert {e.uav for e in in_place} <= landed
+
+
+def _with_reserve(world: World, spares: int) -> World:
+    law = dict(world.spec.law or {}) | {"stations": {"reserve_spares": spares}}
+    return World(world.spec.model_copy(update={"law": law}), world.label)
+
+
+def test_reserved_spares_are_held_back_and_released_only_when_the_cover_needs_them() -> None:
+    """``stations.reserve_spares``: twelve vehicles on `small` keep three spares parked; eight
+    (the plan wants seven) cannot cover without them: the plan takes them back (event
+    ``reserve_released``) and the cover is still met."""
+    small = load_world("small")
+    held = simulate(_with_reserve(small, 3), seed=2, uavs=12)
+    _assert_deployed(held.summary, small.spec.vehicle.body_radius_m)
+    assert held.summary["spares_parked"] >= 3 and held.summary["reserve_released"] is False
+    tight = simulate(_with_reserve(small, 3), seed=1, uavs=8)
+    _assert_deployed(tight.summary, small.spec.vehicle.body_radius_m)
+    released = [e for e in tight.engine.events if e.kind == "reserve_released"]
+    assert len(released) == 1 and released[0].detail["spares"] == 3
+    assert tight.summary["reserve_released"] is True
+    assert tight.summary["short_of_vehicles"] is False
 
 
 def test_paper_deploys_to_full_cover_with_spares_home():
