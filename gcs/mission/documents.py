@@ -162,6 +162,7 @@ def run_summary(
         "uavs": len(sup.uavs),
         "spares_parked": int(sum(p is Phase.PARKED for p in phases)),
         "short_of_vehicles": bool(out.short_of_vehicles) if out else False,
+        "reserve_released": sup.reserve_released,
         "collisions": sup.statustext_collisions + int(flight["uav_contacts"]),
         "wall_collisions_reported": sup.statustext_collisions,
         "uav_contacts": flight["uav_contacts"],

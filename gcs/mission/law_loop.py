@@ -155,6 +155,7 @@ class LawLoop:
             self.beliefs.append(out.belief)
         for event in out.events:
             sysid = self.uavs[event.uav].sysid if event.uav is not None else None
+            self.reserve_released |= event.kind == "reserve_released"
             self.log_event(
                 "engine", event.kind, sysid, engine_t=round(event.t, 3), uav=event.uav,
                 **event.detail,

@@ -165,6 +165,7 @@ class Supervisor(
         self.station_moved = StationMoved()  # stations whose ranges left their solved places
         self._moved_checked = -math.inf  # mission time of the last check
         self.stations_retired: list[int] = []  # engine indices, in order
+        self.reserve_released = False  # the plan took back the spares it held (engine event)
         self.relaunches = 0
         self.output: TickOutput | None = None
         self.output_wall = -math.inf
