@@ -81,6 +81,7 @@ class Simulator:
             link.members[fleet.vehicles[i].sysid] = i
         for link in self.links:
             link.on_message = self._on_message
+            link.faults.clock = lambda: fleet.time  # a flap's outages run on simulated time
         self.periodic: list[Periodic] = []
         self.stats = RunStats()
         self._dirty: set[Link] = set()
@@ -208,6 +209,8 @@ class Simulator:
                 "rx_packets": link.rx_packets,
                 "lost_tx": link.lost_tx,
                 "lost_rx": link.lost_rx,
+                "flapped_tx": link.flapped_tx,
+                "flapped_rx": link.flapped_rx,
                 "bad_frames": link.bad_frames,
             }
             for link in self.links
@@ -229,12 +232,16 @@ class Simulator:
             )
         totals = {
             k: sum(link[k] for link in self.link_summary())
-            for k in ("tx_packets", "rx_packets", "lost_tx", "lost_rx", "bad_frames")
-        }
+            for k in (
+                "tx_packets", "rx_packets", "lost_tx", "lost_rx", "flapped_tx", "flapped_rx",
+                "bad_frames",
+            )
+        }  # fmt: skip
         lines.append(
             f"links {len(self.links)}: sent {totals['tx_packets']}, received "
             f"{totals['rx_packets']}, lost (injected) {totals['lost_tx']} out / "
-            f"{totals['lost_rx']} in, undecodable frames {totals['bad_frames']}"
+            f"{totals['lost_rx']} in, dropped by flaps {totals['flapped_tx']} out / "
+            f"{totals['flapped_rx']} in, undecodable frames {totals['bad_frames']}"
         )
         s = self.stats
         lines.append(

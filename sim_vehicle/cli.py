@@ -5,6 +5,10 @@ Default links follow PX4 SITL: vehicle i (0-based) sends to udp 127.0.0.1:14540+
 apart by system id); ``--url-template`` gives one link per vehicle, e.g.
 ``tcpin:127.0.0.1:{5760+10*i}`` as ArduPilot SITL does. URLs use pymavlink/MAVProxy syntax.
 
+``--loss P`` drops packets at random both ways; ``--flap PERIOD_S:DOWN_S`` takes every link
+down for DOWN_S every PERIOD_S simulated seconds (every packet dropped both ways; the first
+outage at a time drawn from ``--seed``, 0.5-1.5 periods in).
+
 The signing key file holds 32 bytes, raw or as 64 hex characters. With it every vehicle
 signs what it sends and drops (and counts) unsigned or wrongly signed messages.
 
@@ -72,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--loss", type=float, default=0.0, help="packet loss probability, both ways")
     p.add_argument("--latency", type=float, default=0.0, help="one-way latency, ms (simulated)")
+    p.add_argument(
+        "--flap",
+        metavar="PERIOD_S:DOWN_S",
+        help="fault: every link goes down for DOWN_S every PERIOD_S simulated seconds (every "
+        "packet dropped both ways); the first outage at a seeded time of 0.5-1.5 periods",
+    )
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key: 32 raw bytes or hex")
     p.add_argument("--write-fleet", type=Path, help="write the fleet file for `gcs run` here")
     p.add_argument("--physics-hz", type=float, default=50.0, help="physics rate (default 50)")
@@ -273,7 +283,7 @@ class SimVehicleApp:
             velocity_lag_s=args.velocity_lag,
         )
         self.urls = vehicle_urls(args)
-        faults = Faults(args.loss, args.latency / 1000.0, args.speedup, args.seed)
+        faults = Faults(args.loss, args.latency / 1000.0, args.speedup, args.seed, args.flap)
         links: dict[LinkUrl, Link] = {}
         for url in self.urls:
             if url not in links:

@@ -7,7 +7,10 @@ the fleet engine never sees a socket.
 
 Faults (:class:`Faults`) act on every link in both directions: each MAVLink packet is lost
 with probability ``loss`` and delayed by ``latency`` simulated seconds (``latency / speedup``
-of wall time, so a run behaves the same at any speed-up).
+of wall time, so a run behaves the same at any speed-up). A link flap (``flap``,
+:class:`Flap`) takes every link down at once, as a ground station's radio dropping out: while
+down, every packet either way is dropped. Its outages run on the simulated clock, which the
+:class:`~sim_vehicle.app.Simulator` hands to the faults (``Faults.clock``).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,15 +38,49 @@ UDP_BUFFER_BYTES = 4 << 20
 MAX_DRAIN = 10_000  # datagrams read in one poll: bounded, so a flood cannot hold the loop
 
 
+@dataclass(frozen=True)
+class Flap:
+    """Outages of ``down_s`` every ``period_s`` simulated seconds, from ``first_s`` on."""
+
+    period_s: float
+    down_s: float
+    first_s: float  # simulated time the first outage starts
+
+    @classmethod
+    def parse(cls, text: str, rng: np.random.Generator) -> Flap:
+        """``PERIOD_S:DOWN_S``; the first outage starts at a random time (from ``rng``) of
+        0.5 to 1.5 periods, so seeds differ in where the outages fall in a mission."""
+        period_text, sep, down_text = text.partition(":")
+        try:
+            period, down = float(period_text), float(down_text)
+        except ValueError:
+            sep = ""
+        if not sep or not (math.isfinite(period) and 0.0 < down < period):
+            raise ValueError(f"flap {text!r}: expected PERIOD_S:DOWN_S with 0 < DOWN_S < PERIOD_S")
+        return cls(period, down, float(rng.uniform(0.5, 1.5)) * period)
+
+    def down(self, t: float) -> bool:
+        """Whether the links are down at simulated time ``t``."""
+        since = t - self.first_s
+        return since >= 0.0 and since % self.period_s < self.down_s
+
+
 @dataclass
 class Faults:
-    """Loss probability and latency (simulated s) applied to every packet, seeded."""
+    """Loss probability, latency (simulated s) and link flaps applied to every packet, seeded.
+
+    ``flap``: ``PERIOD_S:DOWN_S`` (:meth:`Flap.parse`), timed by ``clock`` (simulated s; the
+    simulator sets it; without one no outage happens).
+    """
 
     loss: float = 0.0
     latency: float = 0.0
     speedup: float = 1.0
     seed: int = 0
+    flap_text: str | None = None
     rng: np.random.Generator = field(init=False)
+    flap: Flap | None = field(init=False, default=None)
+    clock: Callable[[], float] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss < 1.0:
@@ -50,6 +88,8 @@ class Faults:
         if self.latency < 0:
             raise ValueError(f"latency {self.latency}: must be >= 0")
         self.rng = np.random.default_rng(self.seed + 7919)
+        if self.flap_text is not None:  # its own generator: loss draws stay as they were
+            self.flap = Flap.parse(self.flap_text, np.random.default_rng([self.seed, 7927]))
 
     @property
     def wall_delay(self) -> float:
@@ -57,6 +97,10 @@ class Faults:
 
     def lose(self) -> bool:
         return self.loss > 0 and self.rng.random() < self.loss
+
+    def down(self) -> bool:
+        """The links are down (a flap's outage) now."""
+        return self.flap is not None and self.clock is not None and self.flap.down(self.clock())
 
 
 MessageHandler = Callable[["Link", list[mavlink.MAVLink_message]], None]
@@ -76,11 +120,16 @@ class Link:
         self.rx_packets = 0
         self.lost_tx = 0
         self.lost_rx = 0
+        self.flapped_tx = 0  # dropped while a flap had the link down
+        self.flapped_rx = 0
         self.bad_frames = 0
 
     # ----- outgoing -------------------------------------------------------------------------
     def send(self, packet: bytes) -> None:
         """Queue one packet; :meth:`flush` sends what is queued."""
+        if self.faults.down():
+            self.flapped_tx += 1
+            return
         if self.faults.lose():
             self.lost_tx += 1
             return
@@ -118,6 +167,9 @@ class Link:
         before = decoder.bad_frames
         msgs = decoder.feed(data)
         self.bad_frames += decoder.bad_frames - before
+        if msgs and self.faults.down():  # read and dropped, as a dead radio hears nothing
+            self.flapped_rx += len(msgs)
+            return
         kept = []
         for m in msgs:
             if self.faults.lose():

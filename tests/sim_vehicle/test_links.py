@@ -260,3 +260,61 @@ def test_other_tasks_see_the_true_fleet_state_in_the_same_loop() -> None:
     t, pos, armed = seen[-1]
     assert t == pytest.approx(2.0, abs=0.05) and pos.shape == (2, 3) and not armed.any()
     assert np.allclose(pos[:, :2], app.fleet.origin)
+
+
+@pytest.mark.timeout(120)
+def test_flap_stops_heartbeats_both_ways_and_they_resume(start_sim, open_gcs) -> None:
+    """``--flap 3:1.5``: every 3 simulated seconds the link is down for 1.5 s; nothing comes
+    through either way, then the vehicle is heard again."""
+    port = free_port()
+    gcs = open_gcs(f"udpin:127.0.0.1:{port}")
+    sim = start_sim(
+        "--count", 1, "--scenario", "small", "--url", f"udpout:127.0.0.1:{port}",
+        "--flap", "3:1.5", "--seed", 5,
+    )  # fmt: skip
+    gcs.recv("HEARTBEAT", 1)
+    gcs.start_heartbeats(10.0)  # the vehicle's side: these are dropped while the link is down
+    beats: list[float] = []  # wall arrival times
+    stamps: list[int] = []  # LOCAL_POSITION_NED time_boot_ms: the simulated clock, 10 Hz
+    end = time.monotonic() + 12.0  # the first outage may start as late as 4.5 s
+    while time.monotonic() < end:
+        m = gcs.conn.recv_match(blocking=True, timeout=0.1)
+        if m is None or m.get_srcSystem() != 1:
+            continue
+        if m.get_type() == "HEARTBEAT":
+            beats.append(time.monotonic())
+        elif m.get_type() == "LOCAL_POSITION_NED":
+            stamps.append(m.time_boot_ms)
+    gcs.stop_heartbeats()
+    gaps = np.diff(stamps) / 1000.0
+    outages = np.flatnonzero(gaps > 1.2)  # 1.5 s down, less a sample period either side
+    # At least two outages in 12 s, each ended by a message (a gap has one after it), none
+    # longer than the outage: the link comes back.
+    assert outages.size >= 2, gaps.round(2).tolist()
+    assert gaps.max() < 2.0, gaps.round(2).tolist()
+    # Heartbeats (1 Hz) stop too, for well over a second, and come again after.
+    beat_gaps = np.diff(beats)
+    assert beat_gaps.max() > 1.4 and beats[-1] - beats[int(np.argmax(beat_gaps))] > 1.4, beat_gaps
+    link = sim.stop()["links"][0]
+    assert link["flapped_tx"] > 0 and link["flapped_rx"] > 0, link  # both ways
+    assert link["lost_tx"] == 0 and link["lost_rx"] == 0, link  # no random loss asked for
+
+
+def test_flap_argument_is_checked() -> None:
+    from sim_vehicle.links import Faults
+
+    for bad in ("3", "3:3", "3:0", "x:1", "nan:1", "3:-1"):
+        with pytest.raises(ValueError, match="PERIOD_S:DOWN_S"):
+            Faults(flap_text=bad)
+    faults = Faults(seed=5, flap_text="10:2")
+    assert faults.flap is not None and 5.0 <= faults.flap.first_s <= 15.0
+    assert not faults.down()  # no clock yet: never down
+    t = [0.0]
+    faults.clock = lambda: t[0]
+    first = faults.flap.first_s
+    schedule = [(-0.01, False), (0.0, True), (1.99, True), (2.01, False), (10.5, True)]
+    for at, down in [*schedule, (12.5, False)]:
+        t[0] = first + at
+        assert faults.down() is down, at
+    assert Faults(seed=5, flap_text="10:2").flap == faults.flap  # seeded
+    assert Faults(seed=6, flap_text="10:2").flap != faults.flap
