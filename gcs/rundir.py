@@ -4,7 +4,9 @@
 ``run.json``           the run's set-up: scenario, fleet (sysid, UWB node, origin), speed-up
 ``events.jsonl``       every command, ACK, state change and fault, one JSON object a line,
                        flushed as it happens: ``time`` (Unix s), ``t`` (mission s), ``source``
-                       (``bridge``, ``engine`` or ``gcs``), ``event``, ``sysid``, details
+                       (``bridge``, ``engine`` or ``gcs``), ``event``, ``sysid``, details;
+                       the last, ``run_end``, has ``lines_written``: the lines this process
+                       wrote to each JSON-lines file before it (a check for lost lines)
 ``tlogs/``             one MAVLink telemetry log per link (pymavlink-readable)
 ``tags.jsonl``         live tag estimates (scenario frame, m), flushed as they come
 ``network.jsonl``      every network solve: ``engine_t``, and per station its sysid, solved
@@ -104,7 +106,18 @@ class RunDir:
         self._events: IO[str] = open(self.path / "events.jsonl", "a", buffering=1)  # noqa: SIM115
         self._tags: IO[str] = open(self.path / "tags.jsonl", "a", buffering=1)  # noqa: SIM115
         self._network: IO[str] = open(self.path / "network.jsonl", "a", buffering=1)  # noqa: SIM115
+        # Lines written by this process, per file: ``run_end`` carries them, so a reader can
+        # tell a log that lost lines from a complete one.
         self.events_written = 0
+        self.tags_written = 0
+        self.network_written = 0
+
+    def lines_written(self) -> dict[str, int]:
+        return {
+            "events.jsonl": self.events_written,
+            "tags.jsonl": self.tags_written,
+            "network.jsonl": self.network_written,
+        }
 
     def event(self, record: dict[str, Any]) -> None:
         if self._events.closed:  # a late callback after the run ended: nothing to keep
@@ -116,11 +129,13 @@ class RunDir:
         if self._tags.closed:
             return
         self._tags.write(dumps(_clean(record)) + "\n")
+        self.tags_written += 1
 
     def network(self, record: dict[str, Any]) -> None:
         if self._network.closed:
             return
         self._network.write(dumps(_clean(record)) + "\n")
+        self.network_written += 1
 
     def write_json(self, name: str, data: Any) -> Path:
         return write_json(self.path / name, data)

@@ -386,6 +386,10 @@ class Supervisor(
             await self.net.close()
         if self.engine is not None:
             self.engine.close()
-        self.log_event("gcs", "run_end", None, exit_code=exit_code, reason=reason)
+        # The last line: with the lines written before it, so lost lines can be told.
+        self.log_event(
+            "gcs", "run_end", None, exit_code=exit_code, reason=reason,
+            lines_written=self.run_dir.lines_written(),
+        )  # fmt: skip
         self.run_dir.close()
         return summary
