@@ -2,6 +2,10 @@
 
 A benchmark is a module ``bench/bench_<name>.py`` with ``run() -> dict[str, object]``. Figures
 are ratios or rates measured in the same run, since the machines are shared and noisy.
+
+A benchmark with options of its own also has ``main(argv) -> int``: ``python -m bench NAME
+[OPTIONS]`` (its name first and alone) hands it the rest of the command line, e.g.
+``python -m bench faults --quick`` (the fault campaign, ``bench/bench_faults.py``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,11 @@ def main(argv: list[str] | None = None) -> int:
         for m in pkgutil.iter_modules(bench.__path__)
         if m.name.startswith("bench_")
     )
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in names:  # a benchmark with options of its own takes the rest
+        module = importlib.import_module(f"bench.bench_{argv[0]}")
+        if hasattr(module, "main"):
+            return module.main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {names})")
     parser.add_argument("--json", metavar="PATH", help="also write all figures as JSON")
