@@ -45,9 +45,11 @@ What each run is scored on:
   outside the hazards); the time to restore is the simulated time from the last fault to the
   cover complete again (headless: ``time_to_restore_s`` or ``hazard_cover_after_s``; MAVLink:
   the GCS's ``station_retired`` to the next ``cover_complete``).
-* **airborne at exit**: MAVLink, vehicles armed or above 2 cm in the simulator's own final
-  state (``--stats-json``); headless, vehicles the engine still had flying when the
-  simulation ended (only a run cut by the time limit can have any).
+* **airborne at exit** (MAVLink): vehicles armed or above 2 cm in the simulator's own final
+  state (``--stats-json``) once ``gcs run`` has exited. A headless run has no exit (no one
+  lands what still flies when ``simulate`` stops): there the table counts apart the vehicles
+  the engine still had flying when the run stopped (**flying at end**, a run that reached the
+  scenario's time limit unsettled; the live ground station lands them at its time limit).
 * **collisions**: wall contacts and UAV-UAV contacts, ground truth (``collisions``), and the
   headless hazard incursions beside them.
 * **log lines lost** (MAVLink): every line of events.jsonl, tags.jsonl and network.jsonl must
@@ -267,7 +269,8 @@ def _run_headless(run: Run) -> dict[str, Any]:
         recoverable=recoverable,
         restored=restored,
         restore_s=restore_s,
-        airborne_at_exit=int(np.count_nonzero(~done[engine.code])),
+        airborne_at_exit=None,  # no exit: see flying_at_end
+        flying_at_end=int(np.count_nonzero(~done[engine.code])),
         collisions=int(s["collisions"]),
         hazard_incursions=int(s.get("hazard_incursions", 0)),
         log_lines_lost=None,
@@ -608,6 +611,7 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
         restored=restored,
         restore_s=restore_s,
         airborne_at_exit=len(airborne) if vehicles else None,
+        flying_at_end=None,
         airborne_sysids=airborne,
         collisions=int(summary.get("collisions", 0)),
         sim_wall_contacts=sum(int(v.get("collisions", 0)) for v in vehicles),
@@ -661,7 +665,8 @@ def _summarise(name: str, group: list[dict[str, Any]]) -> dict[str, Any]:
     restored = [r for r in recoverable if r["restored"]]
     times = [r["restore_s"] for r in restored if r["restore_s"] is not None]
     lost = [r["log_lines_lost"] for r in ok if r.get("log_lines_lost") is not None]
-    airborne = [r["airborne_at_exit"] for r in ok]
+    airborne = [r["airborne_at_exit"] for r in ok if r["kind"] == "mavlink"]
+    flying = [r["flying_at_end"] for r in ok if r["kind"] == "headless"]
     return {
         "row": name,
         "runs": len(group),
@@ -673,6 +678,9 @@ def _summarise(name: str, group: list[dict[str, Any]]) -> dict[str, Any]:
         "restore_max_s": max(times) if times else None,
         "airborne_at_exit": sum(a for a in airborne if a is not None),
         "airborne_unknown": sum(a is None for a in airborne),
+        "exits": len(airborne),  # runs with an exit (MAVLink)
+        "flying_at_end": sum(flying),
+        "unsettled_runs": sum(f > 0 for f in flying),
         "collisions": sum(r["collisions"] for r in ok),
         "hazard_incursions": sum(r.get("hazard_incursions", 0) for r in ok),
         "log_lines_lost": sum(lost) if lost else None,
@@ -684,7 +692,7 @@ def _summarise(name: str, group: list[dict[str, Any]]) -> dict[str, Any]:
 def format_table(lines: list[dict[str, Any]]) -> str:
     head = (
         f"{'fault mix':<46} {'runs':>4} {'recov':>5} {'restored':>12} {'restore s':>12} "
-        f"{'airb':>4} {'coll':>4} {'incur':>5} {'lost':>4} {'unrec':>5} {'fail':>4}"
+        f"{'airb':>4} {'fly':>4} {'coll':>4} {'incur':>5} {'lost':>4} {'unrec':>5} {'fail':>4}"
     )
     out = [head, "-" * len(head)]
     for line in lines:
@@ -697,18 +705,25 @@ def format_table(lines: list[dict[str, Any]]) -> str:
         )
         times = f"{_fmt(line['restore_median_s'])}/{_fmt(line['restore_max_s'])}"
         lost = "-" if line["log_lines_lost"] is None else line["log_lines_lost"]
-        airborne = str(line["airborne_at_exit"]) + ("?" if line["airborne_unknown"] else "")
+        airborne = (
+            str(line["airborne_at_exit"]) + ("?" if line["airborne_unknown"] else "")
+            if line["exits"]
+            else "-"
+        )
+        flying = str(line["flying_at_end"]) if line["exits"] < line["runs"] else "-"
         if line["row"] in ("total",) or line["row"].endswith(": all"):
             out.append("-" * len(head))
         out.append(
             f"{line['row']:<46} {line['runs']:>4} {line['recoverable']:>5} {restored:>12} "
-            f"{times:>12} {airborne:>4} {line['collisions']:>4} {line['hazard_incursions']:>5} "
+            f"{times:>12} {airborne:>4} {flying:>4} {line['collisions']:>4} "
+            f"{line['hazard_incursions']:>5} "
             f"{lost!s:>4} {line['unrecoverable']:>5} {line['failed']:>4}"
         )
     out.append(
         "restored: of the recoverable runs; restore s: median/max simulated s from the last "
-        "fault to the cover complete again; airb: vehicles airborne at exit; coll: "
-        "collisions; incur: hazard incursions; lost: log lines lost (MAVLink runs); unrec: "
+        "fault to the cover complete again; airb: vehicles airborne at exit (MAVLink); fly: "
+        "vehicles still flying when a headless run stopped at its time limit (no exit there); "
+        "coll: collisions; incur: hazard incursions; lost: log lines lost (MAVLink); unrec: "
         "unrecoverable runs; fail: runs that raised"
     )
     return "\n".join(out)
@@ -726,13 +741,44 @@ def failures(rows: list[dict[str, Any]]) -> list[str]:
             verdict = "not restored" if r["recoverable"] else "unrecoverable"
             out.append(f"{verdict} {what}: {r['reason']}; shortfall {r.get('shortfall')}")
         if r["airborne_at_exit"]:
-            out.append(f"AIRBORNE AT EXIT {what}: {r['airborne_at_exit']}")
+            out.append(f"AIRBORNE AT EXIT {what}: {r['airborne_at_exit']} {r['airborne_sysids']}")
+        if r["flying_at_end"]:
+            out.append(f"FLYING AT THE TIME LIMIT {what}: {r['flying_at_end']}")
         if r["collisions"] or r.get("hazard_incursions"):
             out.append(
                 f"COLLISIONS {what}: {r['collisions']}, incursions {r.get('hazard_incursions')}"
             )
         if r.get("log_lines_lost") or r.get("log_problems"):
             out.append(f"LOG {what}: {r['log_lines_lost']} lost; {r.get('log_problems')}")
+    return out
+
+
+REASON_CLASSES = (  # phrase of a reason -> its class, first match wins
+    (" 0 vehicles left", "fleet exhausted: more stations needed, 0 vehicles left"),
+    ("vehicles left", "more stations needed than vehicles left, some still flying"),
+    ("no localisable site", "free cells out of reach of any localisable site"),
+    ("not localisable in truth", "covered, not localisable in truth (a station sees < 3 earlier)"),
+    ("cells short in truth", "covered on the belief map, cells short in truth"),
+    ("not yet landed", "a station still needed, not landed when the run ended"),
+)
+
+
+def reason_class(reason: str | None) -> str:
+    for phrase, name in REASON_CLASSES:
+        if reason and phrase in reason:
+            return name
+    return f"other: {reason}"
+
+
+def reasons(rows: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Runs not restored, by reason class: unrecoverable ones and recoverable ones apart."""
+    out: dict[str, dict[str, int]] = {"unrecoverable": {}, "recoverable, not restored": {}}
+    for r in rows:
+        if r["status"] != "ok" or r["restored"]:
+            continue
+        side = out["recoverable, not restored" if r["recoverable"] else "unrecoverable"]
+        name = f"{r['kind']}: {reason_class(r['reason'])}"
+        side[name] = side.get(name, 0) + 1
     return out
 
 
@@ -861,6 +907,11 @@ def campaign(settings: Settings, out: Path | None = None) -> dict[str, Any]:
     print()
     print(format_table(lines))
     problems = failures(rows)
+    why = reasons(rows)
+    for side, counts in why.items():
+        print(f"\n{side}, by reason:")
+        for name, count in sorted(counts.items(), key=lambda kv: -kv[1]) or [("none", 0)]:
+            print(f"  {count:>4}  {name}")
     print(f"\nruns not restored, unrecoverable, failed or with a finding ({len(problems)}):")
     for line in problems or ["none"]:
         print(f"  {line}")
@@ -874,6 +925,7 @@ def campaign(settings: Settings, out: Path | None = None) -> dict[str, Any]:
         "gcs_resume_available": resume,
         "mavlink_faults": MAVLINK_FAULTS,
         "table": lines,
+        "not_restored_by_reason": why,
         "acceptance": verdicts,
         "wall_time_s": round(wall, 1),
         "headless_wall_time_s": round(headless_wall, 1),
@@ -917,8 +969,9 @@ def figures_of(document: dict[str, Any]) -> dict[str, object]:
         figures[f"{line['row']}: restore median/max (s)"] = (
             f"{_fmt(line['restore_median_s'])}/{_fmt(line['restore_max_s'])}"
         )
-        figures[f"{line['row']}: airborne, collisions, lines lost"] = (
-            f"{line['airborne_at_exit']}, {line['collisions']}, {line['log_lines_lost']}"
+        figures[f"{line['row']}: airborne at exit, flying at end, collisions, lines lost"] = (
+            f"{line['airborne_at_exit']}, {line['flying_at_end']}, {line['collisions']}, "
+            f"{line['log_lines_lost']}"
         )
     figures["acceptance"] = all(document["acceptance"].values())
     figures["wall time (s)"] = document["wall_time_s"]

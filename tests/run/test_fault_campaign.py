@@ -81,8 +81,11 @@ def test_quick_campaign_accounts_for_every_run_and_lands_everything(tmp_path: Pa
     assert len(rows) == 5 and sorted(r["index"] for r in rows) == list(range(5))
     assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
     for r in rows:
-        assert r["airborne_at_exit"] == 0, r
         assert r["collisions"] == 0, r
+        if r["kind"] == "mavlink":  # an exit: everything on the floor, disarmed
+            assert r["airborne_at_exit"] == 0, r
+        else:  # no exit: what the engine had flying when the run stopped
+            assert r["airborne_at_exit"] is None and r["flying_at_end"] is not None, r
     (mavlink,) = [r for r in rows if r["kind"] == "mavlink"]
     assert mavlink["log_lines_lost"] == 0 and mavlink["log_problems"] == [], mavlink
     assert mavlink["packets_flapped"] > 0 and mavlink["packets_lost"] > 0, mavlink
