@@ -102,3 +102,19 @@ def test_quick_campaign_accounts_for_every_run_and_lands_everything(tmp_path: Pa
     assert len(saved["runs"]) == 5
     with (tmp_path / "campaign.csv").open() as fh:
         assert len(list(csv.DictReader(fh))) == 5
+
+
+def test_run_dir_counts_what_it_writes_for_run_end(tmp_path: Path) -> None:
+    from gcs.rundir import RunDir
+
+    run = RunDir(tmp_path / "run")
+    for k in range(3):
+        run.event({"event": "e", "k": k})
+    run.tag({"t": 0.5, "x": float("nan")})  # strict JSON: NaN is written as null
+    run.network({"engine_t": 1.0})
+    run.event({"event": "run_end", "lines_written": run.lines_written()})
+    run.close()
+    run.event({"event": "late"})  # after close: dropped, and not counted
+    run.write_json("summary.json", {})
+    assert run.lines_written() == {"events.jsonl": 4, "tags.jsonl": 1, "network.jsonl": 1}
+    assert bf.check_logs(run.path) == (0, [])
