@@ -337,9 +337,13 @@ def gcs_resume_available() -> bool:
 
 
 def run_gcs_restart(run: Run, folder: Path) -> dict[str, Any]:
-    """The GCS killed mid-mission and restarted with ``gcs run --resume``: the one place to
-    add it once that option exists (draw it in :func:`draw_campaign`, list it in
-    :data:`MAVLINK_FAULTS`)."""
+    """The GCS killed mid-mission and restarted with ``gcs run --resume``: where it goes once
+    that option exists. To add it: write this (as :func:`run_mavlink`, killing ``gcs run``
+    with SIGKILL mid-deployment and starting ``gcs run --resume`` on the same run directory;
+    the log check must then count the lines of both processes), give its entry in
+    :data:`MAVLINK_FAULTS` a description (its table row then stops saying "not run"), and
+    draw runs with the mix ``("gcs_restart",)`` in :func:`draw_campaign`, dispatched here
+    from :func:`campaign`."""
     raise NotImplementedError("gcs run --resume: the fault is not written yet")
 
 
@@ -647,15 +651,15 @@ def table_rows(rows: list[dict[str, Any]], resume: bool) -> list[dict[str, Any]]
     for kind in dict.fromkeys(r["kind"] for r in rows):
         lines.append(_summarise(f"{kind}: all", [r for r in rows if r["kind"] == kind]))
     lines.append(_summarise("total", rows))
-    lines.append(
-        {
-            "row": "mavlink: gcs_restart",
-            "runs": 0,
-            "note": "not run (gcs run --resume not available)"
-            if not resume
-            else "not run (gcs run --resume exists; bench_faults.run_gcs_restart not written)",
-        }
-    )
+    for name, how in MAVLINK_FAULTS.items():  # fault kinds not written yet: said, not hidden
+        if how is not None:
+            continue
+        note = (
+            "not run (gcs run --resume exists; bench_faults.run_gcs_restart not written)"
+            if resume
+            else "not run (gcs run --resume not available)"
+        )
+        lines.append({"row": f"mavlink: {name}", "runs": 0, "note": note})
     return lines
 
 
