@@ -387,6 +387,9 @@ class DeploymentEngine(StationRepair):
         (reason "hazard"), so the repair covers the rest. Returns the UAVs of those stations.
         """
         polygon = self.hazards.add(polygon, t)
+        # A fault: the plans from now on land only stations they can locate (as a repair's),
+        # since the sites given up may have been the support of stations planned after them.
+        self._faulted = True
         centres = self.belief.centres()
         self.planner.excluded = self.hazards.mask(centres)
         self._hazard_blocked = self.hazards.mask(centres, self.clearance)
