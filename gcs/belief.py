@@ -190,6 +190,35 @@ class BeliefMap:
         small[open_ids] = False
         return unknown & ~small[pockets]
 
+    # ----- saving and restoring (gcs run --resume) --------------------------------------------
+    STATE_ARRAYS = (
+        "free", "occupied", "coverage", "scanned_close", "surface", "whole", "open_fine",
+        "_wall_cells",
+    )  # fmt: skip
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Copies of every array the map learnt from scans: what :meth:`restore` takes back."""
+        return {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Take back what :meth:`state` saved (of a map over the same grid and outline).
+
+        Raises ValueError for a missing array or one of another shape or kind.
+        """
+        for name in self.STATE_ARRAYS:
+            if name not in state:
+                raise ValueError(f"belief state: no array {name!r}")
+            mine, theirs = getattr(self, name), np.asarray(state[name])
+            if theirs.shape != mine.shape or theirs.dtype.kind != mine.dtype.kind:
+                raise ValueError(
+                    f"belief state: {name!r} is {theirs.dtype}{list(theirs.shape)}, "
+                    f"this map's is {mine.dtype}{list(mine.shape)} (another scenario or grid?)"
+                )
+        for name in self.STATE_ARRAYS:  # in place: others may hold these arrays
+            getattr(self, name)[...] = state[name]
+        self.version += 1  # every derived grid (paths, sight) is built again
+        self._solid = None
+
     # ----- learning from scans ---------------------------------------------------------------
     def integrate_scans(
         self, positions: np.ndarray, ranges: np.ndarray, localized: np.ndarray | None = None

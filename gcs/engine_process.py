@@ -25,6 +25,7 @@ import numpy as np
 
 from . import layers
 from .deployment import DeploymentEngine, warm_up
+from .engine_seed import EngineSeed, EngineState, engine_state, seed_engine
 from .scenario import Mission
 
 # The engine process yields the CPU to the links (and, here, to sims), but not so far that a
@@ -61,6 +62,7 @@ class TickInput:
     position_sigma_m: np.ndarray | None = None
     # Base stations (uav, reason) that stopped serving since the last tick (UWB silence).
     retired: list[tuple[int, str]] = field(default_factory=list)
+    want_state: bool = False  # answer with the engine's state, for a checkpoint
 
 
 @dataclass
@@ -78,6 +80,7 @@ class TickOutput:
     belief: layers.BeliefSnapshot | None = None
     short_of_vehicles: bool = False  # every vehicle placed, the plan wanted more
     take_off: list[int] = field(default_factory=list)  # landed UAVs to fly again (a repair)
+    state: EngineState | None = None  # asked for by want_state (gcs.mission.resume)
 
 
 class EngineWorker:
@@ -122,14 +125,22 @@ class EngineWorker:
             layers.snapshot(e, inp.t) if inp.want_map else None,
             e.fleet_short,
             list(cmds.take_off),
+            engine_state(e) if inp.want_state else None,
         )
 
 
 _WORKER: EngineWorker | None = None
 
 
-def _engine_process_init(mission: Mission, start: np.ndarray, parent: int) -> None:
-    """In the engine process: build the engine, and die with the ground station."""
+def _engine_process_init(
+    mission: Mission,
+    start: np.ndarray,
+    parent: int,
+    seed: EngineSeed | None = None,
+    seed_t: float = 0.0,
+) -> None:
+    """In the engine process: build the engine (seeded for a resumed run), and die with the
+    ground station."""
     global _WORKER
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the ground station's to handle
     with contextlib.suppress(OSError):  # links and setpoints first: a late law tick only hovers
@@ -146,7 +157,10 @@ def _engine_process_init(mission: Mission, start: np.ndarray, parent: int) -> No
 
     threading.Thread(target=watch_parent, daemon=True, name="parent watch").start()
     warm_up(mission, start)
-    _WORKER = EngineWorker(DeploymentEngine(mission, start))
+    engine = DeploymentEngine(mission, start)
+    if seed is not None:
+        seed_engine(engine, seed, seed_t)
+    _WORKER = EngineWorker(engine)
 
 
 def _engine_first_three() -> list[int]:
@@ -167,12 +181,19 @@ class EngineProcess:
     scans, commands, new events).
     """
 
-    def __init__(self, mission: Mission, start: np.ndarray) -> None:
+    def __init__(
+        self,
+        mission: Mission,
+        start: np.ndarray,
+        seed: EngineSeed | None = None,
+        seed_t: float = 0.0,
+    ) -> None:
+        """``seed`` (at engine time ``seed_t``): a resumed run's engine (gcs.engine_seed)."""
         self._pool = ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_engine_process_init,
-            initargs=(mission, np.asarray(start, dtype=float), os.getpid()),
+            initargs=(mission, np.asarray(start, dtype=float), os.getpid(), seed, seed_t),
         )
         started = self._pool.submit(_engine_first_three)
         try:
