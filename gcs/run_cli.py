@@ -5,10 +5,13 @@ first three (which are the first base stations where they stand), flies the depl
 with velocity setpoints, lands each UAV where the law says as a UWB base station, and then
 serves live firefighter positions from the UWB console until Ctrl-C. Everything is logged to
 the run directory (--out, default: the fleet file's log_dir/run-<time>); `gcs report DIR`
-draws its figures.
+draws its figures. `--resume DIR` goes on with a run whose ground station died: it reconnects,
+keeps the registered stations, takes the airborne vehicles back and appends to DIR's logs
+(``gcs.mission.resume``).
 
 Exit codes: 0 deployed (or stopped after deployment), 1 the objective could not be met,
-2 a bad fleet file, link, signing key or preflight check, 130 interrupted before deployment.
+2 a bad fleet file, link, signing key, preflight check or run directory to resume, 130
+interrupted before deployment.
 Every airborne vehicle is landed on every way out.
 """
 
@@ -45,6 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleet", required=True, type=Path, help="fleet file (YAML)")
     parser.add_argument("--out", type=Path, help="run directory (default: log_dir/run-<time>)")
     parser.add_argument(
+        "--resume",
+        type=Path,
+        metavar="RUN_DIR",
+        help="go on with the deployment of RUN_DIR after its ground station died: reconnect, "
+        "keep its stations, take the airborne vehicles back; logs append to RUN_DIR",
+    )
+    parser.add_argument(
         "--allow-partial", action="store_true", help="go on without vehicles that do not answer"
     )
     parser.add_argument(
@@ -80,13 +90,28 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     world, mission = load_scenario(fleet.scenario)
-    out = args.out or default_run_dir(fleet.log_dir)
+    checkpoint = None
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        from .mission.resume import ResumeError, check_fits, read_checkpoint
+
+        if args.out is not None and Path(args.out).resolve() != resume.resolve():
+            print("gcs run: --resume writes to the run directory it resumes: drop --out",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        try:
+            checkpoint = read_checkpoint(resume)
+            check_fits(checkpoint, mission.name, {v.sysid for v in fleet.vehicles})
+        except ResumeError as exc:
+            print(f"gcs run: --resume: {exc}", file=sys.stderr)
+            return 2
+    out = resume or args.out or default_run_dir(fleet.log_dir)
     run_dir = RunDir(out)
-    print(f"gcs run: run directory {out}", flush=True)
+    print(f"gcs run: {'resuming ' if resume else ''}run directory {out}", flush=True)
     view = args.view
     if view == "auto":
         view = "live" if sys.stdout.isatty() else "lines"
-    result = asyncio.run(_run(fleet, world, mission, run_dir, args, view))
+    result = asyncio.run(_run(fleet, world, mission, run_dir, args, view, checkpoint))
     print(json.dumps({k: result.summary.get(k) for k in SUMMARY_KEYS}, indent=2), flush=True)
     stream = sys.stdout if result.exit_code == 0 else sys.stderr
     print(f"gcs run: {result.reason}", file=stream, flush=True)
@@ -94,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-async def _run(fleet, world, mission, run_dir: RunDir, args: argparse.Namespace, view: str):
+async def _run(
+    fleet, world, mission, run_dir: RunDir, args: argparse.Namespace, view: str, checkpoint=None
+):
     from .live import LiveView
     from .mission import Supervisor
 
@@ -107,6 +134,7 @@ async def _run(fleet, world, mission, run_dir: RunDir, args: argparse.Namespace,
         exit_when_deployed=args.exit_when_deployed,
         time_limit_s=args.time_limit,
         say=lambda text: print(text, flush=True),
+        resume=checkpoint,
     )
     viewer = None
     if view != "none":

@@ -94,6 +94,20 @@ def default_run_dir(parent: Path) -> Path:
     return path
 
 
+def _end_last_line(path: Path) -> None:
+    """A line a killed writer left unfinished is ended, so the next run's first line is not
+    glued to it (readers skip the broken one: ``load_jsonl``)."""
+    try:
+        with open(path, "rb+") as fh:
+            if fh.seek(0, os.SEEK_END) == 0:
+                return
+            fh.seek(-1, os.SEEK_END)
+            if fh.read(1) != b"\n":
+                fh.write(b"\n")
+    except FileNotFoundError:
+        pass
+
+
 class RunDir:
     """Writers for one run directory; JSON-lines files are flushed line by line."""
 
@@ -101,6 +115,8 @@ class RunDir:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.tlog_dir = self.path / "tlogs"
+        for name in ("events.jsonl", "tags.jsonl", "network.jsonl"):
+            _end_last_line(self.path / name)
         self._events: IO[str] = open(self.path / "events.jsonl", "a", buffering=1)  # noqa: SIM115
         self._tags: IO[str] = open(self.path / "tags.jsonl", "a", buffering=1)  # noqa: SIM115
         self._network: IO[str] = open(self.path / "network.jsonl", "a", buffering=1)  # noqa: SIM115

@@ -130,6 +130,7 @@ class LawLoop:
             position_sigma_m=self._position_sigmas(),
             want_map=not self.beliefs or t - self.beliefs[-1].t >= layers.MAP_PERIOD_S,
             retired=self._pending_retired,
+            want_state=self._checkpoint_due(),
         )
         self._pending_landed, self._pending_lost, self._pending_regained = [], [], []
         self._pending_hazards, self._pending_retired = [], []
@@ -160,7 +161,10 @@ class LawLoop:
                 **event.detail,
             )  # fmt: skip
         # Stations come and go (a retirement may leave as many as there were).
-        if previous is None or [u for u, _ in previous.stations] != [u for u, _ in out.stations]:
+        changed = previous is None or [u for u, _ in previous.stations] != [
+            u for u, _ in out.stations
+        ]
+        if changed:
             for uav, position in out.stations:
                 slot = self.uavs[uav]
                 node = slot.entry.uwb_node
@@ -182,6 +186,7 @@ class LawLoop:
             elif slot.state is SlotState.FLYING:
                 self._start_landing(slot, out.phase[uav].value, register=True)
         self._shape_setpoints()
+        self._checkpoint(out, changed)  # gcs.mission.resume: what a restart takes over
 
     def _record(self, t: float) -> None:
         pos = np.array([s.position for s in self.uavs], dtype=np.float32)

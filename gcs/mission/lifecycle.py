@@ -197,20 +197,24 @@ class VehicleLifecycle:
             raise MissionError(str(exc)) from None
         for uav in self.engine.first_three:
             ready[uav].first_three = True
-        self.safety = SetpointSafety(
-            self.mission, len(ready), self.fleet.setpoint_stale_s, self.fleet.response_lag_s
-        )
-        self.safety.warm_up()
-        self.response = ResponseIdentifier(
-            len(ready), 1.0 / self.fleet.setpoint_rate_hz, self.mission.vehicle.a_max_m_s2
-        )
-        self._logged_lag = np.full(len(ready), np.nan)
+        self._make_filters(len(ready))
         self.log_event(
             "gcs", "engine_created", None, uavs=len(ready),
             sysids=[s.sysid for s in ready],
             first_three=[ready[u].sysid for u in self.engine.first_three],
             start_positions=start.round(3).tolist(),
         )  # fmt: skip
+
+    def _make_filters(self, n: int) -> None:
+        """The setpoint safety filter and the response identifier, for ``n`` vehicles."""
+        self.safety = SetpointSafety(
+            self.mission, n, self.fleet.setpoint_stale_s, self.fleet.response_lag_s
+        )
+        self.safety.warm_up()
+        self.response = ResponseIdentifier(
+            n, 1.0 / self.fleet.setpoint_rate_hz, self.mission.vehicle.a_max_m_s2
+        )
+        self._logged_lag = np.full(n, np.nan)
 
     # ----- launch ----------------------------------------------------------------------------
     async def _launch(self) -> None:

@@ -59,8 +59,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -89,6 +91,7 @@ from .documents import run_info, run_summary, stations_doc
 from .law_loop import LawLoop
 from .lifecycle import VehicleLifecycle
 from .operator_control import OperatorControl
+from .resume import Checkpoint, RunResume
 from .setpoints import SetpointStream
 from .slots import MissionClock, MissionError, RunResult, Slot
 from .uwb import UwbPositioning
@@ -105,7 +108,13 @@ class _StoppedError(Exception):
 
 
 class Supervisor(
-    VehicleLifecycle, UwbPositioning, OperatorControl, SetpointStream, LawLoop, FleetWatch
+    VehicleLifecycle,
+    UwbPositioning,
+    OperatorControl,
+    SetpointStream,
+    LawLoop,
+    FleetWatch,
+    RunResume,
 ):
     """One live mission; see the module docstring. ``await run()`` returns a RunResult."""
 
@@ -120,7 +129,9 @@ class Supervisor(
         exit_when_deployed: bool = False,
         time_limit_s: float | None = None,
         say: Callable[[str], None] = print,
+        resume: Checkpoint | None = None,
     ) -> None:
+        """``resume``: the checkpoint of a run to go on with (``gcs.mission.resume``)."""
         self.fleet = fleet
         self.world = world  # ground truth: for the final evaluation only
         self.mission = mission
@@ -202,6 +213,14 @@ class Supervisor(
         self._resumed.set()
         self._spares_home_requested = False
         self.control = ControlChannel(run_dir.path, self._on_operator, self._log_operator)
+        # Checkpoints and resuming (gcs.mission.resume).
+        self.resume = resume
+        self._pids = [os.getpid()]
+        self._engine_state = None  # the engine's last EngineState, for checkpoint.npz
+        self._checkpoint_wall = -math.inf
+        self._npz_task: asyncio.Future | None = None
+        if resume is not None:
+            self._take_over_checkpoint(resume)
 
     # ----- logging ---------------------------------------------------------------------------
     def log_event(self, source: str, kind: str, sysid: int | None = None, **detail: Any) -> None:
@@ -270,19 +289,25 @@ class Supervisor(
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._on_signal, sig)
-        self.run_dir.write_json("run.json", run_info(self.fleet, self.mission, self.altitude))
+        self._write_run_info()
+        self.log_event("gcs", "run_start", None, pid=os.getpid(), resume=self.resume is not None)
         exit_code, reason = 1, "not started"
         await self.control.start()
         try:
             await self._until_stopped(self._connect())
             present = await self._until_stopped(self._wait_for_vehicles())
             await self._until_stopped(self._open_uwb())
-            await self._until_stopped(self._preflight(present))
-            await self._create_engine()
+            if self.resume is not None:
+                await self._until_stopped(self._resume_fleet(present))
+            else:
+                await self._until_stopped(self._preflight(present))
+                await self._create_engine()
+            self._write_checkpoint_json()  # from now on a restart can take over
             self._spawn(self._setpoint_loop(), "setpoints")
             if self.fleet.speedup > 1:
                 self._spawn(self._heartbeat_loop(), "gcs heartbeat")
-            await self._launch()
+            if self.resume is None:
+                await self._launch()
             if not self.stop.is_set():
                 self._law_task = self._spawn(self._law_loop(), "law")
                 self._spawn(self._watch_loop(), "watch")
@@ -330,6 +355,20 @@ class Supervisor(
     def _on_signal_during_shutdown(self) -> None:
         self.say("gcs run: landing the fleet and flushing logs, please wait")
 
+    def _write_run_info(self) -> None:
+        """run.json; a resumed run keeps the first run's and lists itself under ``resumed``."""
+        info = run_info(self.fleet, self.mission, self.altitude)
+        path = self.run_dir.path / "run.json"
+        if self.resume is not None and path.is_file():
+            with contextlib.suppress(ValueError, OSError):
+                first = json.loads(path.read_text())
+                resumed = [
+                    *first.get("resumed", []),
+                    {"started": info["started"], "pid": os.getpid()},
+                ]
+                info = first | {"resumed": resumed}
+        self.run_dir.write_json("run.json", info)
+
     # ----- shutdown --------------------------------------------------------------------------
     async def _shutdown(self, exit_code: int, reason: str) -> dict[str, Any]:
         self.say(f"gcs run: stopping ({reason})")
@@ -372,6 +411,7 @@ class Supervisor(
                 np.array(self.step_times),
             )
         layers.write(self.run_dir.path / "belief.npz", self.beliefs)
+        await self._finish_checkpoint(exit_code, reason)
         if self.uwb is not None:
             self.uwb.close()
         self.network_solver.close()
