@@ -1113,6 +1113,16 @@ class DeploymentEngine(StationRepair):
         done = [s for s in self.planner.sites if s.status is SiteStatus.REGISTERED]
         return sorted(done, key=lambda s: order[s.uav])
 
+    @property
+    def committed_stations(self) -> list[tuple[int, tuple[float, float]]]:
+        """(UAV, site position) of stations told to land and not yet confirmed, in landing
+        order."""
+        return [
+            (u, (float(site.position[0]), float(site.position[1])))
+            for u in self.landing_order
+            if (site := self.site_of[u]) is not None and site.status is SiteStatus.COMMITTED
+        ]
+
     def belief_cover_fraction(self) -> float:
         """Share of clear cells (known free, never seen occupied) the registered stations see
         ≥ 3 times (belief only): what the plan view shows as covered."""

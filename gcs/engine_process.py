@@ -81,6 +81,8 @@ class TickOutput:
     short_of_vehicles: bool = False  # every vehicle placed, the plan wanted more
     take_off: list[int] = field(default_factory=list)  # landed UAVs to fly again (a repair)
     state: EngineState | None = None  # asked for by want_state (gcs.mission.resume)
+    #: (uav, position) told to land as stations, not yet registered, in landing order
+    committed: list[tuple[int, tuple[float, float]]] = field(default_factory=list)
 
 
 class EngineWorker:
@@ -126,6 +128,7 @@ class EngineWorker:
             e.fleet_short,
             list(cmds.take_off),
             engine_state(e) if inp.want_state else None,
+            e.committed_stations,
         )
 
 

@@ -6,7 +6,8 @@ directory, each file written atomically (a temporary file, then ``os.replace``),
 
 * ``checkpoint.json`` (every CHECKPOINT_PERIOD_S of wall time, and at once when the stations
   change): the vehicles in engine order, the first three, the registered stations in landing
-  order with their positions and σ, the stations retired, each vehicle's phase, whether the
+  order with their positions and σ, those told to land and not yet confirmed, the stations
+  retired, each vehicle's phase, whether the
   floor was explored and the cover met, the clocks (mission and engine time) and counters;
 * ``checkpoint.npz`` (every CHECKPOINT_PERIOD_S): the trajectory so far, the belief map
   snapshots so far (``gcs.layers``) and the engine's learnt belief map
@@ -23,10 +24,12 @@ the ground station was down; its trajectory and belief snapshots follow the firs
 of the checkpoint and sorts each by what it is doing now:
 
 * a registered station stays one, at its registered position (not re-measured);
+* a vehicle told to land as a station before the crash (its site committed) that is down
+  now is registered at its measured position, as the landing's confirmation would have;
 * an airborne vehicle is taken back under velocity control (OFFBOARD, GUIDED), as a vehicle
   that dropped out of it is; one that cannot be is landed, and is lost to the law;
-* an airborne vehicle already in its land mode (a failsafe landing) lands, and then is a
-  ground spare;
+* an airborne vehicle already in its land mode (a failsafe landing, or a station's landing)
+  is let land first (bounded by ``timeouts.landing_s``), then sorted as on the floor;
 * a vehicle on the floor that is no station (it failsafe-landed while the ground station was
   down, or was a spare) is a ground spare: while the cover is not met the engine flies it
   again at once (its first plan needs every vehicle), once it is met it stays parked.
@@ -99,6 +102,7 @@ class CheckpointDoc(_Strict):
     first_three: list[int]  # sysids
     start_positions: list[tuple[float, float]]
     stations: list[StationDoc]  # registered, landing order
+    committed: list[StationDoc] = []  # told to land as stations, not yet confirmed
     retired: list[int]  # sysids
     phases: list[str]
     exploration_done: bool
@@ -286,6 +290,10 @@ class RunResume:
             stations.append(
                 {"sysid": slot.sysid, "position": list(position), "sigma_m": slot.landing_sigma_m}
             )
+        committed = [
+            {"sysid": self.uavs[uav].sysid, "position": list(position)}
+            for uav, position in (out.committed if out is not None else [])
+        ]
         phases = [p.value for p in out.phase] if out is not None else ["explore"] * len(self.uavs)
         return {
             "format": CHECKPOINT_FORMAT,
@@ -302,6 +310,7 @@ class RunResume:
             "first_three": [s.sysid for s in self.uavs if s.first_three],
             "start_positions": np.asarray(self.start_positions).round(3).tolist(),
             "stations": stations,
+            "committed": committed,
             "retired": [self.uavs[u].sysid for u in self.stations_retired],
             "phases": phases,
             "exploration_done": bool(state.exploration_done) if state is not None else False,
@@ -373,7 +382,8 @@ class RunResume:
             slot.first_three = slot.sysid in doc.first_three
         self.start_positions = np.array(doc.start_positions, dtype=float).reshape(-1, 2)
         await self._await_telemetry()
-        registered = {st.sysid: st for st in doc.stations}
+        registered = {st.sysid for st in doc.stations}
+        committed = {st.sysid for st in doc.committed}
         retired = set(doc.retired)
         seed = EngineSeed(
             first_three=[self.by_sysid[s].uav for s in doc.first_three],
@@ -385,9 +395,9 @@ class RunResume:
         )
         self.stations_retired = list(seed.retired)
         reacquiring: list[Slot] = []
-        sorted_out: dict[str, list[int]] = {
-            "stations": [], "airborne": [], "landing": [], "ground_spares": [], "retired": [],
-            "first_three_on_ground": [],
+        settling: list[Slot] = []  # landing, or landed and not yet disarmed
+        found: dict[str, list[int]] = {
+            "airborne": [], "landing": [], "retired": [], "first_three_on_ground": [],
         }  # fmt: skip
         for slot in self.uavs:
             v = slot.vehicle
@@ -400,58 +410,74 @@ class RunResume:
                 v.commanded_airborne = True  # ours now: every way out lands it
             if slot.sysid in registered:
                 slot.state = SlotState.LANDED
-                slot.landing_sigma_m = registered[slot.sysid].sigma_m
-                sorted_out["stations"].append(slot.sysid)
+                slot.landing_sigma_m = next(
+                    st.sigma_m for st in doc.stations if st.sysid == slot.sysid
+                )
             elif slot.sysid in retired:
                 slot.state = SlotState.LANDED
-                sorted_out["retired"].append(slot.sysid)
+                found["retired"].append(slot.sysid)
             elif airborne and tel.mode == LAND_MODES.get(v.flavor):
-                # Its failsafe is taking it down: let it land, then it is a ground spare.
+                # Landing (a station told to, or a failsafe): let it, and see where it ends.
                 slot.state = SlotState.LANDED
-                self._start_landing(slot, "failsafe landing while the GCS was down")
-                self._ground_spare(seed, slot)
-                sorted_out["landing"].append(slot.sysid)
+                self._start_landing(slot, "landing while the GCS was down")
+                settling.append(slot)
+                found["landing"].append(slot.sysid)
             elif airborne:
                 slot.state = SlotState.LAUNCHING
                 reacquiring.append(slot)
-                sorted_out["airborne"].append(slot.sysid)
+                found["airborne"].append(slot.sysid)
             elif slot.first_three and not doc.stations:
                 slot.state = SlotState.GROUND  # the engine lands it where it stands
-                sorted_out["first_three_on_ground"].append(slot.sysid)
+                found["first_three_on_ground"].append(slot.sysid)
             else:
                 slot.state = SlotState.LANDED
                 if tel.armed:  # landed, not yet disarmed: disarm it
                     self._start_landing(slot, "landed while the GCS was down")
-                self._ground_spare(seed, slot)
-                sorted_out["ground_spares"].append(slot.sysid)
+                settling.append(slot)
         started = time.monotonic()
-        # Take the airborne ones back while the engine starts: they hover meanwhile.
+        # Take the airborne ones back while the rest settle and the engine starts: they
+        # hover meanwhile, on the zero setpoint the hand-over streams.
         tasks = [
             self._spawn(self._reacquire(slot), f"reacquire {slot.sysid}") for slot in reacquiring
         ]
+        landings = [s.landing_task for s in settling if s.landing_task is not None]
+        if landings:
+            await asyncio.wait(landings, timeout=self.clock.wall(self.fleet.timeouts.landing_s))
+        landed_stations, spares = [], []
+        for slot in settling:
+            slot.update_position(self.clock.speedup)
+            down = slot.state is SlotState.LANDED and not slot.vehicle.telemetry.armed
+            if down and slot.sysid in committed:
+                # Told to land as a station before the kill, down now: a station where it is,
+                # as the landing's confirmation would have registered it.
+                seed.stations.append((slot.uav, tuple(float(c) for c in slot.position[:2])))
+                landed_stations.append(slot.sysid)
+            else:
+                self._ground_spare(seed, slot)
+                spares.append(slot.sysid)
         await self._create_seeded_engine(seed)
         results = await asyncio.gather(*tasks) if tasks else []
         taken = [s.sysid for s, ok in zip(reacquiring, results, strict=True) if ok]
         self.log_event(
             "gcs", "resumed", None, pid=os.getpid(), pids=self._pids,
             down_s=round(checkpoint.down_s, 3),
-            checkpoint_age_s=round(time.time() - doc.written, 3),
-            stations=sorted_out["stations"], airborne_reacquired=taken,
-            reacquire_failed=[s for s in sorted_out["airborne"] if s not in taken],
-            landing=sorted_out["landing"], ground_spares=sorted_out["ground_spares"],
+            stations=[self.uavs[u].sysid for u, _ in seed.stations],
+            stations_landed_while_down=landed_stations,
+            airborne_reacquired=taken,
+            reacquire_failed=[s for s in found["airborne"] if s not in taken],
+            landing=found["landing"], ground_spares=spares,
             relaunch=[self.uavs[u].sysid for u in seed.relaunch],
             parked=[self.uavs[u].sysid for u in seed.parked],
-            retired=sorted_out["retired"],
-            first_three_on_ground=sorted_out["first_three_on_ground"],
+            retired=found["retired"],
+            first_three_on_ground=found["first_three_on_ground"],
             belief_restored=checkpoint.belief is not None,
             trajectory_ticks=len(self._traj_t), cover_complete=doc.cover_complete,
             recover_s=round(time.monotonic() - started, 3), engine_t=round(self._engine_time(), 3),
         )  # fmt: skip
         self.say(
-            f"gcs run: resumed {checkpoint.path}: {len(sorted_out['stations'])} station(s), "
+            f"gcs run: resumed {checkpoint.path}: {len(seed.stations)} station(s), "
             f"{len(taken)} of {len(reacquiring)} airborne vehicle(s) back under velocity "
-            f"control, {len(sorted_out['ground_spares']) + len(sorted_out['landing'])} on the "
-            "floor as spares"
+            f"control, {len(spares)} on the floor as spares"
         )
 
     def _ground_spare(self, seed: EngineSeed, slot: Slot) -> None:
