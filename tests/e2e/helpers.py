@@ -134,14 +134,19 @@ class Gcs:
     a thread copies what it draws into the log.
     """
 
-    def __init__(self, fleet: Path, out: Path, *args: str, terminal: bool = False) -> None:
+    def __init__(
+        self, fleet: Path, out: Path, *args: str, terminal: bool = False, resume: bool = False
+    ) -> None:
+        """With ``resume``: ``gcs run --resume OUT`` (its events are read from the start of
+        OUT's events.jsonl, the earlier run's too; its output goes to OUT.resumed.log)."""
         self.out = out
         self._events: list[dict[str, Any]] = []
         self._events_offset = 0
-        self.log_path = out.parent / f"{out.name}.log"
+        self.log_path = out.parent / f"{out.name}{'.resumed' if resume else ''}.log"
         self._log = self.log_path.open("w")
         view = "live" if terminal else "lines"
-        command = module_command("gcs", "run", "--fleet", fleet, "--out", out, "--view", view)
+        where = ("--resume", out) if resume else ("--out", out)
+        command = module_command("gcs", "run", "--fleet", fleet, *where, "--view", view)
         stdout = self._log
         if terminal:
             master, slave = os.openpty()

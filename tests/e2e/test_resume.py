@@ -1,0 +1,146 @@
+"""The ground station killed (``kill -9``) mid-deployment, then ``gcs run --resume``: the
+deployment completes, with the first run's stations and every line of its events kept.
+
+Real processes on real sockets: sim_vehicle and two ``gcs run`` processes, one after the
+other, on the same run directory. So that the vehicles' failsafes do not land them while the
+ground station is down (PX4: offboard loss puts a vehicle in Hold for COM_FAIL_ACT_T, 5 s,
+then lands it), the test sets COM_FAIL_ACT_T to 300 s over MAVLink before the first run, on
+every vehicle but one: that one, if it is still in the air at the kill, failsafe-lands while
+the ground station is down and is a ground spare of the resumed run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
+
+VEHICLES = 10
+HOLD_S = 300.0  # COM_FAIL_ACT_T of the vehicles that must wait for the resumed ground station
+
+
+def set_param(port: int, sysids: list[int], name: str, value: float, timeout: float = 30.0):
+    """PARAM_SET ``name`` on each vehicle until its PARAM_VALUE echoes ``value`` (a pymavlink
+    peer on the fleet's UDP port, before any ground station binds it)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    try:
+        wait_for(lambda: conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5), 30,
+                 "a vehicle's heartbeat")  # fmt: skip
+        pending = set(sysids)
+        deadline = time.monotonic() + timeout
+        while pending:
+            assert time.monotonic() < deadline, f"{name} not set on {sorted(pending)}"
+            for sysid in pending:
+                conn.mav.param_set_send(
+                    sysid, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
+                )
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
+                if msg is not None and msg.param_id == name and abs(msg.param_value - value) < 1e-3:
+                    pending.discard(msg.get_srcSystem())
+    finally:
+        conn.close()
+
+
+def lines(path: Path) -> list[str]:
+    return path.read_text().splitlines()
+
+
+def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None:
+    sim = Sim(tmp_path / "sim", "--seed", 2, count=VEHICLES)
+    sysids = [v["sysid"] for v in sim.fleet["vehicles"]]
+    run = tmp_path / "run"
+    first = second = None
+    try:
+        first_engine = None
+        # The victim: the last vehicle, unless it is one of the first three (decided by the
+        # engine, from the start positions: known once the first run has made its engine).
+        held = sysids[:-1]
+        set_param(sim.port, held, "COM_FAIL_ACT_T", HOLD_S)
+        first = Gcs(sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400")
+        first_engine = first.wait_event(lambda e: e["event"] == "engine_created", 300, "engine")
+        surveyed = set(first_engine["first_three"])
+        flown = first.wait_event(
+            lambda e: (
+                e["event"] == "station_registered"
+                and e["source"] == "engine"
+                and e["sysid"] not in surveyed
+            ),
+            300,
+            "a station registered by flight",
+        )
+        airborne = {e["sysid"] for e in first.events() if e["event"] == "under_velocity_control"}
+        assert len(airborne) >= 2, first.story()
+        first.proc.send_signal(signal.SIGKILL)
+        first.proc.wait(30)
+        killed_at = time.time()
+        before = lines(run / "events.jsonl")
+        checkpoint = json.loads((run / "checkpoint.json").read_text())
+        kept = [s["sysid"] for s in checkpoint["stations"]]
+        registered_before = [
+            e["sysid"]
+            for e in first.events()
+            if e["event"] == "station_registered" and e["source"] == "engine"
+        ]
+        first.kill()
+
+        second = Gcs(
+            sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400", resume=True
+        )
+        code = second.wait(300)
+        stats = sim.stop()
+    finally:
+        for gcs in (first, second):
+            if gcs is not None:
+                gcs.kill()
+        sim.kill()
+    out = second.output()
+    assert "Traceback" not in out, out
+    assert code == 0, second.story()
+    after = lines(run / "events.jsonl")
+    assert after[: len(before)] == before  # nothing the first run logged is lost
+    events = [json.loads(line) for line in after]
+    starts = [e for e in events if e["event"] == "run_start"]
+    assert len(starts) == 2 and starts[0]["pid"] != starts[1]["pid"], starts
+    assert starts[1]["resume"] is True
+    (resumed,) = [e for e in events if e["event"] == "resumed"]
+    assert events.index(resumed) >= len(before)
+    # Every station registered before the kill is kept, in landing order.
+    assert kept == registered_before, (kept, registered_before)
+    assert flown["sysid"] in kept
+    # ... and those told to land before the kill that were down when it resumed follow them.
+    assert resumed["stations"] == kept + resumed["stations_landed_while_down"], resumed
+    summary = second.summary()
+    assert summary["los3_fraction"] == 1.0 and summary["localizable"], second.story()
+    assert summary["completion_time_s"] is not None, second.story()
+    assert summary["collisions"] == 0, second.story()
+    stations = json.loads((run / "base_stations.json").read_text())
+    assert [s["sysid"] for s in stations][: len(kept)] == kept
+    # The trajectory holds both runs: ticks from before the kill and after the restart.
+    import numpy as np
+
+    traj = np.load(run / "trajectory.npz")
+    t = traj["t"]
+    assert np.all(np.diff(t) > 0), "trajectory not in time order"
+    assert t[0] < flown["engine_t"] < resumed["engine_t"] < t[-1]
+    victim = sysids[-1]
+    print(
+        f"resume: killed after {len(before)} events with {len(kept)} stations {kept} "
+        f"(+ landed while down {resumed['stations_landed_while_down']}); "
+        f"resumed control {resumed['time'] - killed_at:.1f} s after the kill (recover "
+        f"{resumed['recover_s']} s); re-acquired {resumed['airborne_reacquired']}, "
+        f"failed {resumed['reacquire_failed']}, landing {resumed['landing']}, ground spares "
+        f"{resumed['ground_spares']} (victim {victim}), relaunch {resumed['relaunch']}; "
+        f"deployed with {summary['base_stations']} stations, los3 {summary['los3_fraction']}, "
+        f"completion {summary['completion_time_s']} s, {len(t)} ticks"
+    )
+    assert_all_landed(stats, sim.output())

@@ -1,0 +1,226 @@
+"""`gcs run --resume`, the pieces: the checkpoint written, read back and merged into a new
+run's state; an engine seeded with registered stations, a belief map and spares; and bad
+run directories, which end `gcs run` with exit 2 and a message naming the problem."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from gcs import cli
+from gcs.deployment import DeploymentEngine, Phase
+from gcs.engine_process import TickOutput
+from gcs.engine_seed import EngineSeed, engine_state, seed_engine
+from gcs.fleet import load_fleet
+from gcs.landing import SiteStatus
+from gcs.mission import Supervisor
+from gcs.mission.resume import CHECKPOINT_JSON, CHECKPOINT_NPZ, read_checkpoint
+from gcs.mission.resume import _write_npz as write_npz
+from gcs.rundir import RunDir
+from gcs.scenario import load_scenario
+
+STARTS = [(1.0, 8.5), (2.5, 11.5), (4.0, 8.5), (2.5, 9.5), (1.5, 10.0)]
+
+
+def fleet_file(tmp_path: Path) -> Path:
+    doc = {
+        "scenario": "small",
+        "vehicles": [
+            {"url": "udpin:127.0.0.1:14600", "sysid": k + 1, "uwb_node": k + 1, "origin": list(o)}
+            for k, o in enumerate(STARTS)
+        ],
+    }
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def supervisor(tmp_path: Path, run: Path, resume=None) -> Supervisor:
+    world, mission = load_scenario("small")
+    fleet = load_fleet(fleet_file(tmp_path))
+    return Supervisor(fleet, world, mission, RunDir(run), say=lambda _: None, resume=resume)
+
+
+def engine_with_a_map() -> tuple[DeploymentEngine, dict]:
+    """An engine that has seen some floor, and its state."""
+    _, mission = load_scenario("small")
+    start = np.array(STARTS)
+    engine = DeploymentEngine(mission, start)
+    sensor = mission.sensor
+    engine.observe_scans(np.arange(len(start)), start, np.full((len(start), sensor.sectors), 3.0))
+    return engine, engine_state(engine).belief
+
+
+def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
+    """What a run checkpoints comes back in a resumed run: stations in landing order,
+    trajectory, belief, counters; its clocks go on from the checkpoint's."""
+    run = tmp_path / "run"
+    first = supervisor(tmp_path, run)
+    (run / "run.json").write_text("{}")
+    first.uavs = first.slots
+    for k, slot in enumerate(first.uavs):
+        slot.uav = k
+        slot.first_three = k < 3
+    first.start_positions = np.array(STARTS)
+    first.engine = object()  # stands in: a checkpoint is only written once there is one
+    first.deploy_start = 1.0
+    phases = np.array([Phase.STATION] * 3 + [Phase.EXPLORE, Phase.STATION], dtype=object)
+    first.output = TickOutput(
+        np.zeros((5, 2)), [], [], phases, None, False,
+        [(0, (1.0, 8.5)), (1, (2.5, 11.5)), (2, (4.0, 8.5)), (4, (6.0, 3.0))], 0.4, 0.01,
+    )  # fmt: skip
+    first.uavs[4].landing_sigma_m = 0.05
+    _, belief = engine_with_a_map()
+    first._engine_state = type("S", (), {"belief": belief, "exploration_done": True})()
+    for k in range(7):
+        first._traj_t.append(0.1 * k)
+        first._traj_pos.append(np.full((5, 3), k, dtype=np.float32))
+        first._traj_phase.append(np.zeros(5, dtype=np.int8))
+        first.tick_times.append(0.01)
+        first.step_times.append(0.002)
+    first.counters["commands_sent"] = 12
+    first.ticks = 7
+    first._write_checkpoint_json()
+    write_npz(run / CHECKPOINT_NPZ, first._checkpoint_arrays())
+    first.run_dir.close()
+
+    checkpoint = read_checkpoint(run)
+    doc = checkpoint.doc
+    assert doc.sysids == [1, 2, 3, 4, 5] and doc.first_three == [1, 2, 3]
+    assert [s.sysid for s in doc.stations] == [1, 2, 3, 5]
+    assert doc.stations[3].position == (6.0, 3.0) and doc.stations[3].sigma_m == 0.05
+    assert doc.exploration_done and not doc.cover_complete
+    assert set(checkpoint.belief) == set(belief)
+    assert np.array_equal(checkpoint.belief["free"], belief["free"])
+    assert checkpoint.trajectory["traj_position"].shape == (7, 5, 3)
+
+    second = supervisor(tmp_path, run, resume=checkpoint)
+    assert second._traj_t == pytest.approx([0.1 * k for k in range(7)])
+    assert len(second._traj_pos) == 7 and second.ticks == 7
+    assert second.counters["commands_sent"] == 12
+    assert second.clock.now() >= doc.mission_t  # the mission clock goes on
+    assert second._engine_time() >= doc.engine_t
+    assert second._pids[-1] != doc.pid or len(second._pids) == 2
+    second.run_dir.close()
+
+
+def test_seeded_engine_keeps_stations_belief_and_spares() -> None:
+    source, belief = engine_with_a_map()
+    _, mission = load_scenario("small")
+    engine = DeploymentEngine(mission, np.array(STARTS))
+    stations = [(0, STARTS[0]), (1, STARTS[1]), (2, STARTS[2])]
+    seed = EngineSeed([0, 1, 2], stations, belief, relaunch=[4], exploration_done=False)
+    seed_engine(engine, seed, 50.0)
+    assert np.array_equal(engine.belief.free, source.belief.free)
+    assert np.array_equal(engine.belief.coverage, source.belief.coverage)
+    assert [s.uav for s in engine.stations] == [0, 1, 2]
+    assert all(s.status is SiteStatus.REGISTERED for s in engine.planner.sites)
+    assert list(engine.phase[:3]) == [Phase.STATION] * 3
+    assert engine.first_three == [0, 1, 2]
+    commands = engine.step(50.1, np.array(STARTS), np.zeros((5, 2)), 0.1)
+    assert commands.land == []  # the first three are stations already: no landing again
+    assert commands.take_off == [4]  # the ground spare flies again
+    assert engine.phase[3] is Phase.EXPLORE and engine.phase[4] is Phase.EXPLORE
+    kinds = [e.kind for e in engine.events]
+    assert kinds.count("station_restored") == 3 and "engine_seeded" in kinds
+
+
+def test_seeded_engine_without_stations_lands_the_first_three() -> None:
+    _, mission = load_scenario("small")
+    engine = DeploymentEngine(mission, np.array(STARTS))
+    seed_engine(engine, EngineSeed([2, 0, 1], [], None), 0.0)
+    commands = engine.step(0.0, np.array(STARTS), np.zeros((5, 2)), 0.1)
+    assert sorted(commands.land) == [0, 1, 2]
+
+
+def test_seed_that_does_not_fit_is_refused() -> None:
+    _, mission = load_scenario("small")
+    engine = DeploymentEngine(mission, np.array(STARTS))
+    with pytest.raises(ValueError, match="out of range"):
+        seed_engine(engine, EngineSeed([0, 1, 9], [], None), 0.0)
+    with pytest.raises(ValueError, match="'free'"):
+        seed_engine(engine, EngineSeed([0, 1, 2], [], {"free": np.zeros((3, 3), bool)}), 0.0)
+
+
+def good_run(tmp_path: Path) -> Path:
+    """A run directory with a valid checkpoint (written as a run writes it)."""
+    run = tmp_path / "run"
+    test_checkpoint_round_trip_and_merge(tmp_path)
+    assert read_checkpoint(run) is not None
+    return run
+
+
+def gcs_run(fleet: Path, run: Path, capsys) -> tuple[int, str]:
+    code = cli.main(["run", "--fleet", str(fleet), "--resume", str(run), "--view", "none"])
+    captured = capsys.readouterr()
+    return code, captured.out + captured.err
+
+
+def corrupt_json(run: Path) -> None:
+    text = (run / CHECKPOINT_JSON).read_text()
+    (run / CHECKPOINT_JSON).write_text(text[: len(text) // 2])
+
+
+def wrong_field(run: Path) -> None:
+    doc = json.loads((run / CHECKPOINT_JSON).read_text())
+    doc["stations"][0]["position"] = "north"
+    (run / CHECKPOINT_JSON).write_text(json.dumps(doc))
+
+
+def corrupt_npz(run: Path) -> None:
+    (run / CHECKPOINT_NPZ).write_bytes(b"PK\x03\x04 not a zip file")
+
+
+def ended(run: Path) -> None:
+    doc = json.loads((run / CHECKPOINT_JSON).read_text())
+    doc["ended"] = {"exit_code": 0, "reason": "deployed"}
+    (run / CHECKPOINT_JSON).write_text(json.dumps(doc))
+
+
+def other_scenario(run: Path) -> None:
+    doc = json.loads((run / CHECKPOINT_JSON).read_text())
+    doc["scenario"] = "paper"
+    (run / CHECKPOINT_JSON).write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(
+    ("spoil", "words"),
+    [
+        (lambda run: None, "no such directory"),
+        (lambda run: run.mkdir(), "not a run directory"),
+        (lambda run: (run / CHECKPOINT_JSON).unlink(), "no checkpoint"),
+        (corrupt_json, "checkpoint.json: corrupt checkpoint"),
+        (wrong_field, "field 'stations.0.position'"),
+        (corrupt_npz, "checkpoint.npz: corrupt checkpoint"),
+        (ended, "the run ended (exit 0: deployed); nothing to resume"),
+        (other_scenario, "flew scenario 'paper'"),
+    ],
+    ids=[
+        "missing",
+        "not-a-run",
+        "no-checkpoint",
+        "corrupt-json",
+        "bad-field",
+        "corrupt-npz",
+        "ended",
+        "other-scenario",
+    ],
+)
+def test_bad_run_directory_is_refused_with_exit_2(tmp_path: Path, capsys, spoil, words) -> None:
+    if spoil.__name__ == "<lambda>" and words in ("no such directory", "not a run directory"):
+        run = tmp_path / "elsewhere"
+    else:
+        run = good_run(tmp_path)
+        capsys.readouterr()
+    spoil(run)
+    start = time.monotonic()
+    code, text = gcs_run(fleet_file(tmp_path), run, capsys)
+    assert code == 2, text
+    assert "Traceback" not in text
+    assert words in text, text
+    assert time.monotonic() - start < 10.0  # refused before connecting to anything
