@@ -17,10 +17,20 @@
                        ``sites`` (K,) JSON [[x, y, status, uav], ...]
 ``base_stations.json`` registered base stations in landing order, with the network solve's
                        position, covariance and σ of each (``solved``, ``cov``, ``sigma_m``)
+``checkpoint.json``    what ``gcs run --resume`` takes over (``gcs.mission.resume``), replaced
+                       atomically every 2 s and when the stations change: vehicles in engine
+                       order, first three, stations (landing order, position, σ) and those
+                       told to land, retired, phases, clocks, counters; ``ended`` at a clean end
+``checkpoint.npz``     with it: the trajectory and belief snapshots so far, and the engine's
+                       learnt belief map (``belief_*``: ``BeliefMap.state``)
 ``summary.json``       the same keys as ``gcs simulate`` plus commands_sent, commands_failed,
                        late_ticks_fraction, what happened to each vehicle, and ``network``:
                        the final network solve (``gcs.network_service``)
 =====================  ==========================================================================
+
+A resumed run (``gcs run --resume``) appends to the JSON-lines files, so they hold every run's
+events (a line a killed writer left unfinished is ended first, and readers skip it); the
+``.npz`` files and ``summary.json`` it writes at its end hold both runs.
 
 Evaluation (``summarise``) scores the recorded run against the scenario's ground truth, as
 ``gcs simulate`` does; the live loop itself never looks at it.

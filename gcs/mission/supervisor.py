@@ -25,6 +25,11 @@
    mission keeps positioning tags until stopped (or ends, with ``exit_when_deployed``); a
    station retired then starts the law loop again, on the same clock, for the repair.
 
+A resumed run (``resume``: ``gcs run --resume``, :mod:`gcs.mission.resume`) replaces steps
+3 and 4: it sorts the vehicles of the run's checkpoint by what they do now, takes the airborne
+ones back under velocity control, and starts an engine seeded with the registered stations
+and the learnt map; from step 5 on it is the same mission, checkpointing as it goes.
+
 Frames: vehicle i's LOCAL_POSITION_NED has its origin at the fleet file's ``origin`` (x0, y0):
 x = x0 + east, y = y0 + north. Setpoints go back as north = v_y, east = v_x and
 down = −k_z·(h − z), the altitude hold of ``gcs simulate``.
