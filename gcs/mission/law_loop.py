@@ -185,6 +185,9 @@ class LawLoop:
                 self._register_grounded(slot)
             elif slot.state is SlotState.FLYING:
                 self._start_landing(slot, out.phase[uav].value, register=True)
+            elif self._relaunching(slot):  # not up yet: it lands once it is
+                reason = out.phase[uav].value
+                self._spawn(self._land_after_relaunch(slot, reason), f"land {slot.sysid} later")
         self._shape_setpoints()
         self._checkpoint(out, changed)  # gcs.mission.resume: what a restart takes over
 

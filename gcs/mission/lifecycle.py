@@ -263,7 +263,23 @@ class VehicleLifecycle:
         self.silence.forget(node)
         self.positioning.remove_anchor(node)  # a station that flies again is no anchor
         self.network_solver.network.suspend_station(node)  # nor are its ranges any more
-        self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")
+        slot.relaunch_task = self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")
+
+    def _relaunching(self, slot: Slot) -> bool:
+        return slot.relaunch_task is not None and not slot.relaunch_task.done()
+
+    async def _land_after_relaunch(self, slot: Slot, reason: str) -> None:
+        """The engine lands a vehicle its take-off order has not got up yet (a plan done in
+        a tick, e.g. on a restored map, sends the spare it just re-launched home again): land
+        it once it is up, or, if it never left the floor, confirm it where it stands."""
+        await asyncio.wait({slot.relaunch_task})
+        if slot.state is SlotState.FLYING:
+            self._start_landing(slot, reason, register=True)
+        elif slot.state is SlotState.LANDED and not slot.vehicle.telemetry.armed:
+            slot.update_position(self.clock.speedup)
+            position = slot.position[:2].copy()
+            self._pending_landed.append((slot.uav, position, self._engine_time()))
+            self.log_event("gcs", "landed", slot.sysid, position=position.round(3).tolist())
 
     async def _relaunch_one(self, slot: Slot) -> None:
         if slot.landing_task is not None and not slot.landing_task.done():

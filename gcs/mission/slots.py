@@ -55,6 +55,7 @@ class Slot:
     reengaged: bool = False
     reengage_task: asyncio.Task | None = None
     landing_task: asyncio.Task | None = None
+    relaunch_task: asyncio.Task | None = None  # flown again for the engine (a repair)
     last_scan_time: float = -math.inf
     safety_scan_time: float = -math.inf  # the safety filter's last scan
     position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # scenario x, y, z

@@ -4,9 +4,9 @@ deployment completes, with the first run's stations and every line of its events
 Real processes on real sockets: sim_vehicle and two ``gcs run`` processes, one after the
 other, on the same run directory. So that the vehicles' failsafes do not land them while the
 ground station is down (PX4: offboard loss puts a vehicle in Hold for COM_FAIL_ACT_T, 5 s,
-then lands it), the test sets COM_FAIL_ACT_T to 300 s over MAVLink before the first run, on
-every vehicle but one: that one, if it is still in the air at the kill, failsafe-lands while
-the ground station is down and is a ground spare of the resumed run.
+then lands it), the test sets COM_FAIL_ACT_T to 300 s over MAVLink before the first run. One
+explorer is landed while the ground station is down (a pymavlink peer sends it NAV_LAND, as
+its failsafe would have): the resumed run must take it as a ground spare and fly it again.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import signal
 import time
 from pathlib import Path
 
-from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
+from tests.e2e.helpers import Gcs, Listener, Sim, assert_all_landed, wait_for
 
 VEHICLES = 10
 HOLD_S = 300.0  # COM_FAIL_ACT_T of the vehicles that must wait for the resumed ground station
@@ -51,6 +51,25 @@ def set_param(port: int, sysids: list[int], name: str, value: float, timeout: fl
         conn.close()
 
 
+def land_while_down(port: int, sysid: int) -> None:
+    """NAV_LAND to ``sysid`` from a pymavlink peer on the fleet's port, until it is down."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    listener = Listener(port)
+    nan = float("nan")
+    try:
+
+        def down() -> bool:
+            listener.conn.mav.command_long_send(
+                sysid, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, nan, nan, nan, nan
+            )
+            return listener.all_down({sysid})
+
+        wait_for(down, 60, f"sysid {sysid} landed and disarmed")
+    finally:
+        listener.close()
+
+
 def lines(path: Path) -> list[str]:
     return path.read_text().splitlines()
 
@@ -62,10 +81,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
     first = second = None
     try:
         first_engine = None
-        # The victim: the last vehicle, unless it is one of the first three (decided by the
-        # engine, from the start positions: known once the first run has made its engine).
-        held = sysids[:-1]
-        set_param(sim.port, held, "COM_FAIL_ACT_T", HOLD_S)
+        set_param(sim.port, sysids, "COM_FAIL_ACT_T", HOLD_S)
         first = Gcs(sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400")
         first_engine = first.wait_event(lambda e: e["event"] == "engine_created", 300, "engine")
         surveyed = set(first_engine["first_three"])
@@ -86,12 +102,28 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
         before = lines(run / "events.jsonl")
         checkpoint = json.loads((run / "checkpoint.json").read_text())
         kept = [s["sysid"] for s in checkpoint["stations"]]
-        registered_before = [
+        registered_before = {
             e["sysid"]
             for e in first.events()
             if e["event"] == "station_registered" and e["source"] == "engine"
+        }
+        # Landing order is the order the engine told them to land (land_station).
+        landing_order = [
+            e["sysid"]
+            for e in first.events()
+            if e["event"] == "land_station" and e["sysid"] in registered_before
         ]
         first.kill()
+        # An explorer lands while the ground station is down (its failsafe, sooner).
+        flying = [
+            sysid
+            for sysid, phase in zip(checkpoint["sysids"], checkpoint["phases"], strict=True)
+            if phase in ("explore", "transit", "wait", "return")
+        ]
+        victim = flying[0] if flying else None
+        if victim is not None:
+            land_while_down(sim.port, victim)
+        restarted_at = time.time()
 
         second = Gcs(
             sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400", resume=True
@@ -115,7 +147,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
     (resumed,) = [e for e in events if e["event"] == "resumed"]
     assert events.index(resumed) >= len(before)
     # Every station registered before the kill is kept, in landing order.
-    assert kept == registered_before, (kept, registered_before)
+    assert kept == landing_order, (kept, landing_order)
     assert flown["sysid"] in kept
     # ... and those told to land before the kill that were down when it resumed follow them.
     assert resumed["stations"] == kept + resumed["stations_landed_while_down"], resumed
@@ -132,11 +164,17 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
     t = traj["t"]
     assert np.all(np.diff(t) > 0), "trajectory not in time order"
     assert t[0] < flown["engine_t"] < resumed["engine_t"] < t[-1]
-    victim = sysids[-1]
+    if victim is not None:  # a ground spare, flown again (the cover was not met yet)
+        assert victim in resumed["ground_spares"] and victim in resumed["relaunch"], resumed
+        assert any(
+            e["event"] == "under_velocity_control" and e["sysid"] == victim
+            for e in events[events.index(resumed) :]
+        ), second.story()
     print(
         f"resume: killed after {len(before)} events with {len(kept)} stations {kept} "
         f"(+ landed while down {resumed['stations_landed_while_down']}); "
-        f"resumed control {resumed['time'] - killed_at:.1f} s after the kill (recover "
+        f"resumed control {resumed['time'] - killed_at:.1f} s after the kill, "
+        f"{resumed['time'] - restarted_at:.1f} s after the restart (recover "
         f"{resumed['recover_s']} s); re-acquired {resumed['airborne_reacquired']}, "
         f"failed {resumed['reacquire_failed']}, landing {resumed['landing']}, ground spares "
         f"{resumed['ground_spares']} (victim {victim}), relaunch {resumed['relaunch']}; "
