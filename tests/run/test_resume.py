@@ -224,3 +224,44 @@ def test_bad_run_directory_is_refused_with_exit_2(tmp_path: Path, capsys, spoil,
     assert "Traceback" not in text
     assert words in text, text
     assert time.monotonic() - start < 10.0  # refused before connecting to anything
+
+
+def test_a_landing_ordered_before_a_relaunch_got_up_waits_for_it(tmp_path: Path) -> None:
+    """The engine sends a spare it has just re-launched home at once (a one-tick plan on a
+    restored map): if the take-off never left the floor the landing is confirmed where it
+    stands; if it did, the vehicle is landed once it is up."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from gcs.mission import SlotState
+
+    sup = supervisor(tmp_path, tmp_path / "run")
+    slot = sup.slots[3]
+    slot.uav = 3
+    tel = SimpleNamespace(
+        armed=False, position_ned=(1.0, 2.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
+        position_time=time.monotonic(), altitude=0.0,
+    )  # fmt: skip
+    slot.vehicle = SimpleNamespace(telemetry=tel)
+    landings: list[str] = []
+    sup._start_landing = lambda s, reason, register=False: landings.append(reason)
+
+    async def scenario(final: SlotState) -> None:
+        relaunch = asyncio.get_running_loop().create_future()
+        slot.relaunch_task, slot.state = relaunch, SlotState.LAUNCHING
+        assert sup._relaunching(slot)
+        waiting = asyncio.ensure_future(sup._land_after_relaunch(slot, "home_landing"))
+        await asyncio.sleep(0.01)
+        assert not waiting.done()  # nothing happens before the re-launch is over
+        slot.state = final
+        relaunch.set_result(None)
+        await waiting
+
+    asyncio.run(scenario(SlotState.LANDED))  # it never left the floor
+    ((uav, position, _),) = sup._pending_landed
+    assert uav == 3 and position.tolist() == pytest.approx([STARTS[3][0] + 2.0, STARTS[3][1] + 1.0])
+    assert landings == []
+    sup._pending_landed.clear()
+    asyncio.run(scenario(SlotState.FLYING))  # up: landed as any landing the engine orders
+    assert landings == ["home_landing"] and sup._pending_landed == []
+    sup.run_dir.close()
