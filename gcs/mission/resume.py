@@ -129,8 +129,8 @@ class Checkpoint:
     snapshots: list[layers.BeliefSnapshot] = field(default_factory=list)
 
     @property
-    def down_s(self) -> float:
-        """Wall s since the checkpoint was written."""
+    def age_s(self) -> float:
+        """Wall s since the checkpoint was written (at least the time the GCS was down)."""
         return max(0.0, time.time() - self.doc.written)
 
 
@@ -237,7 +237,7 @@ class RunResume:
     def _take_over_checkpoint(self, checkpoint: Checkpoint) -> None:
         """Clocks, trajectory, belief snapshots and counters go on from the checkpoint."""
         doc = checkpoint.doc
-        down = checkpoint.down_s * self.clock.speedup  # vehicle s the ground station was down
+        down = checkpoint.age_s * self.clock.speedup  # vehicle s since the checkpoint
         # The mission clock goes on from the checkpoint's, the time down included.
         self.clock._t0 = time.monotonic() - (doc.mission_t + down) / self.clock.speedup
         self.deploy_start = doc.deploy_start
@@ -460,7 +460,7 @@ class RunResume:
         taken = [s.sysid for s, ok in zip(reacquiring, results, strict=True) if ok]
         self.log_event(
             "gcs", "resumed", None, pid=os.getpid(), pids=self._pids,
-            down_s=round(checkpoint.down_s, 3),
+            checkpoint_age_s=round(checkpoint.age_s, 3),
             stations=[self.uavs[u].sysid for u, _ in seed.stations],
             stations_landed_while_down=landed_stations,
             airborne_reacquired=taken,
