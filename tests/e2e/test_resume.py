@@ -4,7 +4,8 @@ deployment completes, with the first run's stations and every line of its events
 Real processes on real sockets: sim_vehicle and two ``gcs run`` processes, one after the
 other, on the same run directory. So that the vehicles' failsafes do not land them while the
 ground station is down (PX4: offboard loss puts a vehicle in Hold for COM_FAIL_ACT_T, 5 s,
-then lands it), the test sets COM_FAIL_ACT_T to 300 s over MAVLink before the first run. One
+then lands it; ArduPilot lands FS_GCS_TIMEOUT, 5 s, after the last GCS heartbeat), the test
+sets COM_FAIL_ACT_T to 300 s (FS_GCS_TIMEOUT to 120 s) over MAVLink before the first run. One
 explorer is landed while the ground station is down (a pymavlink peer sends it NAV_LAND, as
 its failsafe would have): the resumed run must take it as a ground spare and fly it again.
 """
@@ -17,10 +18,16 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from tests.e2e.helpers import Gcs, Listener, Sim, assert_all_landed, wait_for
 
 VEHICLES = 10
-HOLD_S = 300.0  # COM_FAIL_ACT_T of the vehicles that must wait for the resumed ground station
+# So that the vehicles wait in the air for the resumed ground station: PX4 holds this long
+# after losing offboard setpoints (then lands), ArduPilot's GCS failsafe waits this long for
+# a heartbeat (at its maximum, 120 s; meanwhile GUIDED stops and hovers on a velocity timeout).
+HOLD_PARAMS = {"px4": ("COM_FAIL_ACT_T", 300.0), "ardupilot": ("FS_GCS_TIMEOUT", 120.0)}
 
 
 def set_param(port: int, sysids: list[int], name: str, value: float, timeout: float = 30.0):
@@ -74,14 +81,16 @@ def lines(path: Path) -> list[str]:
     return path.read_text().splitlines()
 
 
-def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None:
-    sim = Sim(tmp_path / "sim", "--seed", 2, count=VEHICLES)
+@pytest.mark.parametrize("flavor", ["px4", "ardupilot"])
+def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor: str) -> None:
+    sim = Sim(tmp_path / "sim", "--seed", 2, "--flavor", flavor, count=VEHICLES)
     sysids = [v["sysid"] for v in sim.fleet["vehicles"]]
     run = tmp_path / "run"
     first = second = None
     try:
         first_engine = None
-        set_param(sim.port, sysids, "COM_FAIL_ACT_T", HOLD_S)
+        name, value = HOLD_PARAMS[flavor]
+        set_param(sim.port, sysids, name, value)
         first = Gcs(sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400")
         first_engine = first.wait_event(lambda e: e["event"] == "engine_created", 300, "engine")
         surveyed = set(first_engine["first_three"])
@@ -152,14 +161,14 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
     # ... and those told to land before the kill that were down when it resumed follow them.
     assert resumed["stations"] == kept + resumed["stations_landed_while_down"], resumed
     summary = second.summary()
-    assert summary["los3_fraction"] == 1.0 and summary["localizable"], second.story()
-    assert summary["completion_time_s"] is not None, second.story()
-    assert summary["collisions"] == 0, second.story()
+    cover = {k: summary[k] for k in ("los3_fraction", "localizable", "completion_time_s")}
+    assert cover["los3_fraction"] == 1.0 and cover["localizable"], f"{cover}\n{second.story()}"
+    assert cover["completion_time_s"] is not None, f"{cover}\n{second.story()}"
+    collided = {k: summary[k] for k in ("collisions", "wall_collisions_reported", "uav_contacts")}
+    assert summary["collisions"] == 0, f"{collided}\n{second.story()}"
     stations = json.loads((run / "base_stations.json").read_text())
     assert [s["sysid"] for s in stations][: len(kept)] == kept
     # The trajectory holds both runs: ticks from before the kill and after the restart.
-    import numpy as np
-
     traj = np.load(run / "trajectory.npz")
     t = traj["t"]
     assert np.all(np.diff(t) > 0), "trajectory not in time order"
@@ -169,9 +178,9 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path) -> None
         assert any(
             e["event"] == "under_velocity_control" and e["sysid"] == victim
             for e in events[events.index(resumed) :]
-        ), second.story()
+        ), f"victim {victim} never flew again\n{second.story()}"
     print(
-        f"resume: killed after {len(before)} events with {len(kept)} stations {kept} "
+        f"resume ({flavor}): killed after {len(before)} events with {len(kept)} stations {kept} "
         f"(+ landed while down {resumed['stations_landed_while_down']}); "
         f"resumed control {resumed['time'] - killed_at:.1f} s after the kill, "
         f"{resumed['time'] - restarted_at:.1f} s after the restart (recover "
