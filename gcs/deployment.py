@@ -1075,11 +1075,22 @@ class DeploymentEngine(StationRepair):
         free = list(np.flatnonzero(~taken))
         centre = slots.mean(axis=0) if len(slots) else positions.mean(axis=0)
         going: list[tuple[int, int]] = []  # (spare, its slot)
+        stranded: list[int] = []
         for uav in sorted(spares, key=lambda u: math.dist(positions[u], centre)):
             if not free:
-                break
+                stranded.append(uav)
+                continue
             d = [math.dist(positions[uav], slots[k]) for k in free]
             going.append((uav, free.pop(int(np.argmin(d)))))
+        for uav in stranded:
+            # More spares than home slots (a repair or a restart flew parked ones again):
+            # it holds where it is and lands there once the cover is met, as a spare that
+            # cannot reach its slot does; exploring on, it would hover to the time limit.
+            self.goal[uav] = positions[uav]
+            self.fields.drop(uav)
+            self._enter(uav, Phase.RETURN)
+            self._returning_since[uav] = t
+            self.log(t, "spare_return", uav, slot=None, in_place=True)
         if not going:
             return
         fields = self._fields_to(slots[[k for _, k in going]])

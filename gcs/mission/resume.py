@@ -404,10 +404,14 @@ class RunResume:
             tel = v.telemetry
             slot.update_position(self.clock.speedup)
             airborne = tel.armed and (
-                (tel.altitude or 0.0) > 0.2 or tel.landed_state_name in ("takeoff", "in_air")
+                (tel.altitude or 0.0) > 0.2
+                or tel.landed_state_name in ("takeoff", "in_air", "landing")
             )
-            if airborne:
-                v.commanded_airborne = True  # ours now: every way out lands it
+            if tel.armed:
+                # Ours now: every way out lands it; and one armed on the floor is landed
+                # (NAV_LAND, the autopilot disarms), never disarmed by command, in case it
+                # is still descending its last centimetres.
+                v.commanded_airborne = True
             if slot.sysid in registered:
                 slot.state = SlotState.LANDED
                 slot.landing_sigma_m = next(

@@ -23,7 +23,7 @@ import pytest
 
 from tests.e2e.helpers import Gcs, Listener, Sim, assert_all_landed, wait_for
 
-VEHICLES = 10
+VEHICLES = 12  # of 12, spares still fly when the first flown stations register
 # So that the vehicles wait in the air for the resumed ground station: PX4 holds this long
 # after losing offboard setpoints (then lands), ArduPilot's GCS failsafe waits this long for
 # a heartbeat (at its maximum, 120 s; meanwhile GUIDED stops and hovers on a velocity timeout).
@@ -129,7 +129,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
             for sysid, phase in zip(checkpoint["sysids"], checkpoint["phases"], strict=True)
             if phase in ("explore", "transit", "wait", "return")
         ]
-        victim = flying[0] if flying else None
+        victim = flying[-1] if len(flying) >= 2 else None  # and the others are taken back
         if victim is not None:
             land_while_down(sim.port, victim)
         restarted_at = time.time()
@@ -173,6 +173,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
     t = traj["t"]
     assert np.all(np.diff(t) > 0), "trajectory not in time order"
     assert t[0] < flown["engine_t"] < resumed["engine_t"] < t[-1]
+    assert resumed["reacquire_failed"] == [], second.story()
     if victim is not None:  # a ground spare, flown again (the cover was not met yet)
         assert victim in resumed["ground_spares"] and victim in resumed["relaunch"], resumed
         assert any(

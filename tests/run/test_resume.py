@@ -265,3 +265,27 @@ def test_a_landing_ordered_before_a_relaunch_got_up_waits_for_it(tmp_path: Path)
     asyncio.run(scenario(SlotState.FLYING))  # up: landed as any landing the engine orders
     assert landings == ["home_landing"] and sup._pending_landed == []
     sup.run_dir.close()
+
+
+def test_more_spares_than_home_slots_land_where_they_are() -> None:
+    """A restart (or a repair) that flew a parked spare again can leave more spares than home
+    slots: those without one hold where they are and land there once the cover is met,
+    instead of exploring on to the time limit."""
+    _, mission = load_scenario("small")
+    engine = DeploymentEngine(mission, np.array(STARTS))
+    stations = [(0, STARTS[0]), (1, STARTS[1]), (2, STARTS[2])]
+    seed_engine(engine, EngineSeed([0, 1, 2], stations, engine_with_a_map()[1]), 0.0)
+    positions = np.array(STARTS)
+    engine.step(0.0, positions, np.zeros((5, 2)), 0.1)  # the graph the fields are traced on
+    slot = np.array([[4.4, 7.9]])
+    engine._home_slots = lambda: slot  # one slot for two spares
+    engine._send_spares_home(1.0, positions)
+    assert list(engine.phase[3:]) == [Phase.RETURN, Phase.RETURN]
+    homed = [u for u in (3, 4) if np.allclose(engine.goal[u], slot[0])]
+    (stranded,) = {3, 4} - set(homed)
+    assert len(homed) == 1 and np.allclose(engine.goal[stranded], positions[stranded])
+    (event,) = [e for e in engine.events if e.kind == "spare_return" and e.uav == stranded]
+    assert event.detail == {"slot": None, "in_place": True}
+    engine.cover_time = 2.0  # once the cover is met it lands where it holds
+    commands = engine.step(3.0, positions, np.zeros((5, 2)), 0.1)
+    assert stranded in commands.land
