@@ -83,6 +83,7 @@ class TickOutput:
     state: EngineState | None = None  # asked for by want_state (gcs.mission.resume)
     #: (uav, position) told to land as stations, not yet registered, in landing order
     committed: list[tuple[int, tuple[float, float]]] = field(default_factory=list)
+    landing_order: list[int] = field(default_factory=list)  # stations, committed or not
 
 
 class EngineWorker:
@@ -129,6 +130,7 @@ class EngineWorker:
             list(cmds.take_off),
             engine_state(e) if inp.want_state else None,
             e.committed_stations,
+            list(e.landing_order),
         )
 
 

@@ -103,6 +103,7 @@ class CheckpointDoc(_Strict):
     start_positions: list[tuple[float, float]]
     stations: list[StationDoc]  # registered, landing order
     committed: list[StationDoc] = []  # told to land as stations, not yet confirmed
+    landing_order: list[int] = []  # sysids of both, as the engine told them to land
     retired: list[int]  # sysids
     phases: list[str]
     exploration_done: bool
@@ -311,6 +312,7 @@ class RunResume:
             "start_positions": np.asarray(self.start_positions).round(3).tolist(),
             "stations": stations,
             "committed": committed,
+            "landing_order": [self.uavs[u].sysid for u in out.landing_order] if out else [],
             "retired": [self.uavs[u].sysid for u in self.stations_retired],
             "phases": phases,
             "exploration_done": bool(state.exploration_done) if state is not None else False,
@@ -459,6 +461,9 @@ class RunResume:
             else:
                 self._ground_spare(seed, slot)
                 spares.append(slot.sysid)
+        # Each station saw three landed before it: the engine's landing order, kept.
+        rank = {sysid: k for k, sysid in enumerate(doc.landing_order)}
+        seed.stations.sort(key=lambda st: rank.get(self.uavs[st[0]].sysid, len(rank)))
         await self._create_seeded_engine(seed)
         results = await asyncio.gather(*tasks) if tasks else []
         taken = [s.sysid for s, ok in zip(reacquiring, results, strict=True) if ok]

@@ -158,8 +158,11 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
     # Every station registered before the kill is kept, in landing order.
     assert kept == landing_order, (kept, landing_order)
     assert flown["sysid"] in kept
-    # ... and those told to land before the kill that were down when it resumed follow them.
-    assert resumed["stations"] == kept + resumed["stations_landed_while_down"], resumed
+    # ... with those told to land before the kill that were down when it resumed, in the
+    # engine's landing order.
+    landed_while_down = resumed["stations_landed_while_down"]
+    assert sorted(resumed["stations"]) == sorted(kept + landed_while_down), resumed
+    assert [s for s in resumed["stations"] if s in kept] == kept, resumed
     summary = second.summary()
     cover = {k: summary[k] for k in ("los3_fraction", "localizable", "completion_time_s")}
     assert cover["los3_fraction"] == 1.0 and cover["localizable"], f"{cover}\n{second.story()}"
@@ -167,7 +170,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
     collided = {k: summary[k] for k in ("collisions", "wall_collisions_reported", "uav_contacts")}
     assert summary["collisions"] == 0, f"{collided}\n{second.story()}"
     stations = json.loads((run / "base_stations.json").read_text())
-    assert [s["sysid"] for s in stations][: len(kept)] == kept
+    assert [s["sysid"] for s in stations if s["sysid"] in kept] == kept
     # The trajectory holds both runs: ticks from before the kill and after the restart.
     traj = np.load(run / "trajectory.npz")
     t = traj["t"]

@@ -74,6 +74,8 @@ def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
         np.zeros((5, 2)), [], [], phases, None, False,
         [(0, (1.0, 8.5)), (1, (2.5, 11.5)), (2, (4.0, 8.5)), (4, (6.0, 3.0))], 0.4, 0.01,
     )  # fmt: skip
+    first.output.committed = [(3, (5.0, 6.0))]  # told to land, not yet confirmed
+    first.output.landing_order = [0, 1, 2, 3, 4]
     first.uavs[4].landing_sigma_m = 0.05
     _, belief = engine_with_a_map()
     first._engine_state = type("S", (), {"belief": belief, "exploration_done": True})()
@@ -94,6 +96,8 @@ def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
     assert doc.sysids == [1, 2, 3, 4, 5] and doc.first_three == [1, 2, 3]
     assert [s.sysid for s in doc.stations] == [1, 2, 3, 5]
     assert doc.stations[3].position == (6.0, 3.0) and doc.stations[3].sigma_m == 0.05
+    assert [(s.sysid, s.position) for s in doc.committed] == [(4, (5.0, 6.0))]
+    assert doc.landing_order == [1, 2, 3, 4, 5]
     assert doc.exploration_done and not doc.cover_complete
     assert set(checkpoint.belief) == set(belief)
     assert np.array_equal(checkpoint.belief["free"], belief["free"])
