@@ -164,9 +164,19 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
     assert sorted(resumed["stations"]) == sorted(kept + landed_while_down), resumed
     assert [s for s in resumed["stations"] if s in kept] == kept, resumed
     summary = second.summary()
-    cover = {k: summary[k] for k in ("los3_fraction", "localizable", "completion_time_s")}
-    assert cover["los3_fraction"] == 1.0 and cover["localizable"], f"{cover}\n{second.story()}"
-    assert cover["completion_time_s"] is not None, f"{cover}\n{second.story()}"
+    cover = {
+        k: summary[k]
+        for k in ("los3_fraction", "localizable", "completion_time_s", "gcs_cover_time_s",
+                  "belief_cover_fraction")
+    }  # fmt: skip
+    assert cover["gcs_cover_time_s"] is not None, f"{cover}\n{second.story()}"
+    assert cover["belief_cover_fraction"] == 1.0, f"{cover}\n{second.story()}"
+    if flavor == "px4":
+        # In ground truth too. ArduPilot's coarse proximity sectors leave the belief map
+        # short of the truth at times (a few cells; test_deploy asserts no truth cover for
+        # it either): there the GCS's own cover is what the resume is judged on.
+        assert cover["los3_fraction"] == 1.0 and cover["localizable"], f"{cover}\n{second.story()}"
+        assert cover["completion_time_s"] is not None, f"{cover}\n{second.story()}"
     collided = {k: summary[k] for k in ("collisions", "wall_collisions_reported", "uav_contacts")}
     assert summary["collisions"] == 0, f"{collided}\n{second.story()}"
     stations = json.loads((run / "base_stations.json").read_text())
@@ -191,7 +201,9 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
         f"{resumed['recover_s']} s); re-acquired {resumed['airborne_reacquired']}, "
         f"failed {resumed['reacquire_failed']}, landing {resumed['landing']}, ground spares "
         f"{resumed['ground_spares']} (victim {victim}), relaunch {resumed['relaunch']}; "
-        f"deployed with {summary['base_stations']} stations, los3 {summary['los3_fraction']}, "
-        f"completion {summary['completion_time_s']} s, {len(t)} ticks"
+        f"deployed with {summary['base_stations']} stations, truth los3 "
+        f"{summary['los3_fraction']:.4f} localizable {summary['localizable']}, "
+        f"GCS cover at {summary['gcs_cover_time_s']} s (truth completion "
+        f"{summary['completion_time_s']} s), {len(t)} ticks"
     )
     assert_all_landed(stats, sim.output())
