@@ -156,6 +156,7 @@ class LawLoop:
             self.beliefs.append(out.belief)
         for event in out.events:
             sysid = self.uavs[event.uav].sysid if event.uav is not None else None
+            self.reserve_released |= event.kind == "reserve_released"
             self.log_event(
                 "engine", event.kind, sysid, engine_t=round(event.t, 3), uav=event.uav,
                 **event.detail,
@@ -174,6 +175,7 @@ class LawLoop:
                 )
                 self.positioning.set_anchor(node, *self.network_solver.network.anchor(node))
                 self.silence.watch(node, self.clock.now())
+                self.station_faults.watch(slot.sysid)
             self.run_dir.write_json(
                 "base_stations.json", stations_doc(out, self.uavs, self.network_solver.network)
             )

@@ -10,7 +10,7 @@ import pytest
 
 from gcs.deployment import PLAN_STEPS_PER_TICK
 from gcs.simulate import simulate
-from sim_vehicle.world import load_world
+from sim_vehicle.world import World, load_world
 from tests.util import module_command, subprocess_env
 
 SUMMARY_KEYS = {
@@ -65,6 +65,45 @@ def test_a_fleet_too_small_for_the_floor_never_reports_cover():
 
 
 @pytest.mark.slow
+def test_spares_beyond_the_home_slots_land_where_they_hold() -> None:
+    """Twelve vehicles on `small`: more spares than the start box has free slots. Those left
+    without one hold where they are and land there once the cover is met; left exploring they
+    hovered over the explored floor until the time limit (seen over MAVLink)."""
+    world = load_world("small")
+    result = simulate(world, seed=1, uavs=12)
+    summary = result.summary
+    _assert_deployed(summary, world.spec.vehicle.body_radius_m)
+    events = result.engine.events
+    in_place = [e for e in events if e.kind == "spare_return" and e.detail.get("in_place")]
+    assert in_place, "no spare was left without a home slot: the case is not exercised"
+    assert summary["settled_time_s"] is not None
+    assert summary["simulated_time_s"] < world.spec.time_limit_s - 30
+    assert summary["spares_parked"] + summary["base_stations"] == 12
+    landed = {e.uav for e in events if e.kind == "spare_parked"}
+    assert {e.uav for e in in_place} <= landed
+
+
+def _with_reserve(world: World, spares: int) -> World:
+    law = dict(world.spec.law or {}) | {"stations": {"reserve_spares": spares}}
+    return World(world.spec.model_copy(update={"law": law}), world.label)
+
+
+def test_reserved_spares_are_held_back_and_released_only_when_the_cover_needs_them() -> None:
+    """``stations.reserve_spares``: twelve vehicles on `small` keep three spares parked; eight
+    (the plan wants seven) cannot cover without them: the plan takes them back (event
+    ``reserve_released``) and the cover is still met."""
+    small = load_world("small")
+    held = simulate(_with_reserve(small, 3), seed=2, uavs=12)
+    _assert_deployed(held.summary, small.spec.vehicle.body_radius_m)
+    assert held.summary["spares_parked"] >= 3 and held.summary["reserve_released"] is False
+    tight = simulate(_with_reserve(small, 3), seed=1, uavs=8)
+    _assert_deployed(tight.summary, small.spec.vehicle.body_radius_m)
+    released = [e for e in tight.engine.events if e.kind == "reserve_released"]
+    assert len(released) == 1 and released[0].detail["spares"] == 3
+    assert tight.summary["reserve_released"] is True
+    assert tight.summary["short_of_vehicles"] is False
+
+
 def test_paper_deploys_to_full_cover_with_spares_home():
     world = load_world("paper")
     result = simulate(world, seed=1)
@@ -251,7 +290,7 @@ def test_uavs_regained_after_the_plan_go_home_each_to_a_slot_of_its_own() -> Non
     for victim in victims:
         assert engine.phase[victim] in (Phase.RETURN, Phase.HOME_LANDING, Phase.LANDING)
         assert any(e.uav == victim for e in returns)
-    slots = [tuple(e.detail["slot"]) for e in returns]
+    slots = [tuple(e.detail["slot"]) for e in returns if e.detail["slot"] is not None]
     assert len(set(slots)) == len(slots), slots
 
 
