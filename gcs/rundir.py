@@ -19,10 +19,20 @@
                        ``sites`` (K,) JSON [[x, y, status, uav], ...]
 ``base_stations.json`` registered base stations in landing order, with the network solve's
                        position, covariance and σ of each (``solved``, ``cov``, ``sigma_m``)
+``checkpoint.json``    what ``gcs run --resume`` takes over (``gcs.mission.resume``), replaced
+                       atomically every 2 s and when the stations change: vehicles in engine
+                       order, first three, stations (landing order, position, σ) and those
+                       told to land, retired, phases, clocks, counters; ``ended`` at a clean end
+``checkpoint.npz``     with it: the trajectory and belief snapshots so far, and the engine's
+                       learnt belief map (``belief_*``: ``BeliefMap.state``)
 ``summary.json``       the same keys as ``gcs simulate`` plus commands_sent, commands_failed,
                        late_ticks_fraction, what happened to each vehicle, and ``network``:
                        the final network solve (``gcs.network_service``)
 =====================  ==========================================================================
+
+A resumed run (``gcs run --resume``) appends to the JSON-lines files, so they hold every run's
+events (a line a killed writer left unfinished is ended first, and readers skip it); the
+``.npz`` files and ``summary.json`` it writes at its end hold both runs.
 
 Evaluation (``summarise``) scores the recorded run against the scenario's ground truth, as
 ``gcs simulate`` does; the live loop itself never looks at it.
@@ -96,6 +106,20 @@ def default_run_dir(parent: Path) -> Path:
     return path
 
 
+def _end_last_line(path: Path) -> None:
+    """A line a killed writer left unfinished is ended, so the next run's first line is not
+    glued to it (readers skip the broken one: ``load_jsonl``)."""
+    try:
+        with open(path, "rb+") as fh:
+            if fh.seek(0, os.SEEK_END) == 0:
+                return
+            fh.seek(-1, os.SEEK_END)
+            if fh.read(1) != b"\n":
+                fh.write(b"\n")
+    except FileNotFoundError:
+        pass
+
+
 class RunDir:
     """Writers for one run directory; JSON-lines files are flushed line by line."""
 
@@ -103,6 +127,8 @@ class RunDir:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.tlog_dir = self.path / "tlogs"
+        for name in ("events.jsonl", "tags.jsonl", "network.jsonl"):
+            _end_last_line(self.path / name)
         self._events: IO[str] = open(self.path / "events.jsonl", "a", buffering=1)  # noqa: SIM115
         self._tags: IO[str] = open(self.path / "tags.jsonl", "a", buffering=1)  # noqa: SIM115
         self._network: IO[str] = open(self.path / "network.jsonl", "a", buffering=1)  # noqa: SIM115

@@ -197,20 +197,24 @@ class VehicleLifecycle:
             raise MissionError(str(exc)) from None
         for uav in self.engine.first_three:
             ready[uav].first_three = True
-        self.safety = SetpointSafety(
-            self.mission, len(ready), self.fleet.setpoint_stale_s, self.fleet.response_lag_s
-        )
-        self.safety.warm_up()
-        self.response = ResponseIdentifier(
-            len(ready), 1.0 / self.fleet.setpoint_rate_hz, self.mission.vehicle.a_max_m_s2
-        )
-        self._logged_lag = np.full(len(ready), np.nan)
+        self._make_filters(len(ready))
         self.log_event(
             "gcs", "engine_created", None, uavs=len(ready),
             sysids=[s.sysid for s in ready],
             first_three=[ready[u].sysid for u in self.engine.first_three],
             start_positions=start.round(3).tolist(),
         )  # fmt: skip
+
+    def _make_filters(self, n: int) -> None:
+        """The setpoint safety filter and the response identifier, for ``n`` vehicles."""
+        self.safety = SetpointSafety(
+            self.mission, n, self.fleet.setpoint_stale_s, self.fleet.response_lag_s
+        )
+        self.safety.warm_up()
+        self.response = ResponseIdentifier(
+            n, 1.0 / self.fleet.setpoint_rate_hz, self.mission.vehicle.a_max_m_s2
+        )
+        self._logged_lag = np.full(n, np.nan)
 
     # ----- launch ----------------------------------------------------------------------------
     async def _launch(self) -> None:
@@ -261,7 +265,23 @@ class VehicleLifecycle:
         self.station_moved.forget(node)
         self.positioning.remove_anchor(node)  # a station that flies again is no anchor
         self.network_solver.network.suspend_station(node)  # nor are its ranges any more
-        self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")
+        slot.relaunch_task = self._spawn(self._relaunch_one(slot), f"relaunch {slot.sysid}")
+
+    def _relaunching(self, slot: Slot) -> bool:
+        return slot.relaunch_task is not None and not slot.relaunch_task.done()
+
+    async def _land_after_relaunch(self, slot: Slot, reason: str) -> None:
+        """The engine lands a vehicle its take-off order has not got up yet (a plan done in
+        a tick, e.g. on a restored map, sends the spare it just re-launched home again): land
+        it once it is up, or, if it never left the floor, confirm it where it stands."""
+        await asyncio.wait({slot.relaunch_task})
+        if slot.state is SlotState.FLYING:
+            self._start_landing(slot, reason, register=True)
+        elif slot.state is SlotState.LANDED and not slot.vehicle.telemetry.armed:
+            slot.update_position(self.clock.speedup)
+            position = slot.position[:2].copy()
+            self._pending_landed.append((slot.uav, position, self._engine_time()))
+            self.log_event("gcs", "landed", slot.sysid, position=position.round(3).tolist())
 
     async def _relaunch_one(self, slot: Slot) -> None:
         if slot.landing_task is not None and not slot.landing_task.done():
