@@ -13,7 +13,10 @@ and seeds it with an :class:`EngineSeed`, recovered from the run directory's che
   EXPLORE (every site planned but not landed is planned again); ground spares are PARKED, or
   flown again at once (``relaunch``, as a repair does) while the cover is still short;
   vehicles that could not be taken back are LOST;
-* a cover met before the restart stays met (its spares still in the air are sent home).
+* a cover met before the restart stays met (its spares still in the air are sent home);
+* a fault before the restart still counts (plans land only stations they can locate), and
+  spares the plan had taken back from its reserve stay taken. Hazard zones are declared
+  again by the mission (``gcs.mission.resume``), as the operator had.
 
 Pure, as the engine is: no I/O, no clock (``t`` comes in).
 """
@@ -41,6 +44,8 @@ class EngineSeed:
     lost: list[int] = field(default_factory=list)
     exploration_done: bool = False
     cover_complete: bool = False
+    faulted: bool = False  # a fault came before: plans land only stations they can locate
+    reserve_released: bool = False  # the plan took back the spares it held
 
 
 @dataclass
@@ -50,11 +55,17 @@ class EngineState:
     belief: dict[str, np.ndarray]
     exploration_done: bool
     cover_complete: bool
+    faulted: bool = False
+    reserve_released: bool = False
 
 
 def engine_state(engine: DeploymentEngine) -> EngineState:
     return EngineState(
-        engine.belief.state(), bool(engine.exploration_done), engine.cover_time is not None
+        engine.belief.state(),
+        bool(engine.exploration_done),
+        engine.cover_time is not None,
+        bool(engine._faulted),
+        bool(engine.reserve_released),
     )
 
 
@@ -92,6 +103,8 @@ def seed_engine(engine: DeploymentEngine, seed: EngineSeed, t: float) -> None:
     for uav in seed.relaunch:
         engine._relaunch(uav)
     engine.exploration_done = seed.exploration_done
+    engine._faulted = engine._faulted or seed.faulted
+    engine.reserve_released = seed.reserve_released
     if seed.cover_complete:
         engine.exploration_done = True
         engine.plan_complete = True

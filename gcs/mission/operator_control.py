@@ -66,6 +66,7 @@ class OperatorControl:
             except ValueError as exc:
                 return {"ok": False, "reason": str(exc)}
             self._pending_hazards.append(polygon)
+            self.hazards_declared.append(polygon)
             self.say(f"gcs run: hazard zone declared by the operator at t = {t:.1f} s")
             return {"ok": True, "engine_t": round(t, 3)}
         targets = self.uavs if command == "land-all" else [self.by_sysid.get(request["sysid"])]

@@ -8,7 +8,9 @@ directory, each file written atomically (a temporary file, then ``os.replace``),
   change): the vehicles in engine order, the first three, the registered stations in landing
   order with their positions and σ, those told to land and not yet confirmed, the stations
   retired, each vehicle's phase, whether the
-  floor was explored and the cover met, the clocks (mission and engine time) and counters;
+  floor was explored and the cover met, whether the engine had seen a fault and taken back
+  its reserve, the hazard zones the operator declared (declared again by the resumed run),
+  the clocks (mission and engine time) and counters;
 * ``checkpoint.npz`` (every CHECKPOINT_PERIOD_S): the trajectory so far, the belief map
   snapshots so far (``gcs.layers``) and the engine's learnt belief map
   (:meth:`gcs.belief.BeliefMap.state`, arrays ``belief_*``).
@@ -108,6 +110,9 @@ class CheckpointDoc(_Strict):
     phases: list[str]
     exploration_done: bool
     cover_complete: bool
+    faulted: bool = False  # the engine had seen a fault (plans only localisable)
+    reserve_released: bool = False
+    hazards: list[list[tuple[float, float]]] = []  # polygons the operator declared, m
     counters: dict[str, int]
     ticks: int
     slots_scheduled: int
@@ -261,6 +266,7 @@ class RunResume:
         self.statustext_collisions = doc.statustext_collisions
         self.scan_sources = dict(doc.scan_sources)
         self._pids = [*doc.pids, os.getpid()]
+        self._checkpoint_hazards = [list(p) for p in doc.hazards]
 
     # ----- checkpoints -----------------------------------------------------------------------
     def _checkpoint_due(self) -> bool:
@@ -317,6 +323,9 @@ class RunResume:
             "phases": phases,
             "exploration_done": bool(state.exploration_done) if state is not None else False,
             "cover_complete": out is not None and out.cover_time is not None,
+            "faulted": bool(state.faulted) if state is not None else False,
+            "reserve_released": bool(self.reserve_released),
+            "hazards": [np.asarray(p).round(3).tolist() for p in self.hazards_declared],
             "counters": dict(self.counters),
             "ticks": self.ticks,
             "slots_scheduled": self.slots_scheduled,
@@ -394,7 +403,10 @@ class RunResume:
             retired=[self.by_sysid[s].uav for s in doc.retired],
             exploration_done=doc.exploration_done,
             cover_complete=doc.cover_complete,
+            faulted=doc.faulted,
+            reserve_released=doc.reserve_released,
         )
+        self.reserve_released = doc.reserve_released
         self.stations_retired = list(seed.retired)
         reacquiring: list[Slot] = []
         settling: list[Slot] = []  # landing, or landed and not yet disarmed
@@ -562,6 +574,11 @@ class RunResume:
         except EngineStartError as exc:
             raise MissionError(str(exc)) from None
         self._make_filters(len(self.uavs))
+        for polygon in self._checkpoint_hazards:  # as the operator declared them
+            polygon = np.asarray(polygon, dtype=float)
+            self.safety.declare_hazard(polygon, t)
+            self._pending_hazards.append(polygon)
+            self.hazards_declared.append(polygon)
         self.log_event(
             "gcs", "engine_created", None, uavs=len(self.uavs),
             sysids=[s.sysid for s in self.uavs],

@@ -195,6 +195,8 @@ class Supervisor(
         self._pending_lost: list[int] = []
         self._pending_regained: list[int] = []
         self._pending_hazards: list[np.ndarray] = []  # declared by the operator, for the engine
+        self.hazards_declared: list[np.ndarray] = []  # every one so far (for a resume)
+        self._checkpoint_hazards: list[list] = []  # a resumed run's, declared again
         self._pending_retired: list[tuple[int, str]] = []  # (uav, reason), for the engine
         self._law_task: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()

@@ -15,7 +15,7 @@ import yaml
 from gcs import cli
 from gcs.deployment import DeploymentEngine, Phase
 from gcs.engine_process import TickOutput
-from gcs.engine_seed import EngineSeed, engine_state, seed_engine
+from gcs.engine_seed import EngineSeed, EngineState, engine_state, seed_engine
 from gcs.fleet import load_fleet
 from gcs.landing import SiteStatus
 from gcs.mission import Supervisor
@@ -78,7 +78,8 @@ def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
     first.output.landing_order = [0, 1, 2, 3, 4]
     first.uavs[4].landing_sigma_m = 0.05
     _, belief = engine_with_a_map()
-    first._engine_state = type("S", (), {"belief": belief, "exploration_done": True})()
+    first._engine_state = EngineState(belief, True, False, faulted=True)
+    first.hazards_declared.append(np.array([[15.0, 1.0], [18.0, 1.0], [18.0, 4.0]]))
     for k in range(7):
         first._traj_t.append(0.1 * k)
         first._traj_pos.append(np.full((5, 3), k, dtype=np.float32))
@@ -99,6 +100,8 @@ def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
     assert [(s.sysid, s.position) for s in doc.committed] == [(4, (5.0, 6.0))]
     assert doc.landing_order == [1, 2, 3, 4, 5]
     assert doc.exploration_done and not doc.cover_complete
+    assert doc.faulted and not doc.reserve_released
+    assert doc.hazards == [[(15.0, 1.0), (18.0, 1.0), (18.0, 4.0)]]
     assert set(checkpoint.belief) == set(belief)
     assert np.array_equal(checkpoint.belief["free"], belief["free"])
     assert checkpoint.trajectory["traj_position"].shape == (7, 5, 3)
@@ -110,6 +113,7 @@ def test_checkpoint_round_trip_and_merge(tmp_path: Path) -> None:
     assert second.clock.now() >= doc.mission_t  # the mission clock goes on
     assert second._engine_time() >= doc.engine_t
     assert second._pids[-1] != doc.pid or len(second._pids) == 2
+    assert second._checkpoint_hazards == doc.hazards  # declared again with the new engine
     second.run_dir.close()
 
 
@@ -140,6 +144,21 @@ def test_seeded_engine_without_stations_lands_the_first_three() -> None:
     seed_engine(engine, EngineSeed([2, 0, 1], [], None), 0.0)
     commands = engine.step(0.0, np.array(STARTS), np.zeros((5, 2)), 0.1)
     assert sorted(commands.land) == [0, 1, 2]
+
+
+def test_a_fault_and_a_released_reserve_survive_the_restart() -> None:
+    """An engine that had seen a fault (a retirement, a hazard) plans only localisable
+    stations; its state says so, and a seeded engine goes on that way."""
+    _, mission = load_scenario("small")
+    before = DeploymentEngine(mission, np.array(STARTS))
+    before.declare_hazard(np.array([[15.0, 1.0], [18.0, 1.0], [18.0, 4.0], [15.0, 4.0]]), 5.0)
+    before.reserve_released = True
+    state = engine_state(before)
+    assert state.faulted and state.reserve_released
+    after = DeploymentEngine(mission, np.array(STARTS))
+    assert not after._faulted
+    seed_engine(after, EngineSeed([0, 1, 2], [], None, faulted=True, reserve_released=True), 9.0)
+    assert after._faulted and after.reserve_released
 
 
 def test_seed_that_does_not_fit_is_refused() -> None:
