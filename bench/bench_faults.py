@@ -29,9 +29,14 @@ drawn from one seeded generator (``--seed``), so the same command draws the same
   tests/e2e/test_station_loss.py: with 8 on ``small`` the plan usually makes every vehicle a
   station and no spare is left to fly a repair.
 
-* **gcs_restart** (the GCS killed and restarted, ``gcs run --resume``): not run until
-  ``gcs run --help`` shows ``--resume``; the one place to add it is :func:`run_gcs_restart`
-  (:data:`MAVLINK_FAULTS` lists it).
+* **gcs_restart** (``--restart-runs``, default 2): the same fleet and 20 % loss, the
+  vehicles' offboard-loss hold raised over MAVLink first (PX4 ``COM_FAIL_ACT_T`` 300 s, so
+  they wait in the air for the ground station, as tests/e2e/test_resume.py), ``gcs run``
+  killed with SIGKILL once RESTART_AFTER_STATIONS stations have registered and a checkpoint
+  has been written after them, then ``gcs run --resume`` on the same run directory with
+  ``--exit-when-deployed`` (:func:`run_gcs_restart`). Restored: deployed (3-LOS 1.0 and
+  localisable in truth); the restore time is from the kill to the resumed run's
+  ``deployed`` (wall s × speed-up); the log check counts both processes' lines.
 
 What each run is scored on:
 
@@ -92,6 +97,7 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HEADLESS_RUNS = 140  # default, 20 of each mix: the acceptance asks >= 100
 MAVLINK_RUNS = 5
+RESTART_RUNS = 2
 FIRST_SEED = 201  # run seeds from here: the law was tuned on seeds 1-120
 HEADLESS_MIXES: tuple[tuple[str, ...], ...] = (
     ("station_loss",),
@@ -182,6 +188,7 @@ def draw_campaign(
     scenario: str = "paper",
     uavs: int | None = None,
     mavlink_vehicles: int = 10,
+    restart_runs: int = 0,
 ) -> list[Run]:
     """Every run of the campaign, drawn from ``seed``."""
     from sim_vehicle.world import load_world
@@ -213,6 +220,12 @@ def draw_campaign(
             "flap": f"{rng.uniform(*FLAP_PERIOD_S):.1f}:{rng.uniform(*FLAP_DOWN_S):.2f}",
         }
         campaign.append(Run(runs + k, "mavlink", "small", FIRST_SEED + k, MAVLINK_MIX, params))
+    for k in range(restart_runs):
+        index = runs + mavlink_runs + k
+        params = {"vehicles": mavlink_vehicles, "loss": PACKET_LOSS}
+        campaign.append(
+            Run(index, "mavlink", "small", FIRST_SEED + mavlink_runs + k, RESTART_MIX, params)
+        )
     return campaign
 
 
@@ -337,14 +350,151 @@ def gcs_resume_available() -> bool:
 
 
 def run_gcs_restart(run: Run, folder: Path) -> dict[str, Any]:
-    """The GCS killed mid-mission and restarted with ``gcs run --resume``: where it goes once
-    that option exists. To add it: write this (as :func:`run_mavlink`, killing ``gcs run``
-    with SIGKILL mid-deployment and starting ``gcs run --resume`` on the same run directory;
-    the log check must then count the lines of both processes), give its entry in
-    :data:`MAVLINK_FAULTS` a description (its table row then stops saying "not run"), and
-    draw runs with the mix ``("gcs_restart",)`` in :func:`draw_campaign`, dispatched here
-    from :func:`campaign`."""
-    raise NotImplementedError("gcs run --resume: the fault is not written yet")
+    """One GCS-restart run's row (see the module docstring). Never raises."""
+    folder.mkdir(parents=True, exist_ok=True)
+    procs: list[subprocess.Popen] = []
+    try:
+        return _run_gcs_restart(run, folder, procs)
+    except Exception as exc:
+        return _row(run, status="failed", error=f"{type(exc).__name__}: {exc}", folder=str(folder))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+def _set_param(port: int, sysids: list[int], name: str, value: float, timeout: float) -> None:
+    """PARAM_SET on every vehicle until each echoes it, from a pymavlink peer on the fleet's
+    UDP port before the ground station binds it (loss: it is sent again)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    try:
+        pending, deadline = set(sysids), time.monotonic() + timeout
+        while pending:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name} not set on {sorted(pending)}")
+            for sysid in pending:
+                conn.mav.param_set_send(sysid, 1, name.encode(), value, M_REAL32)
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
+                if msg is not None and msg.param_id == name and abs(msg.param_value - value) < 1e-3:
+                    pending.discard(msg.get_srcSystem())
+    finally:
+        conn.close()
+
+
+M_REAL32 = 9  # MAV_PARAM_TYPE_REAL32
+
+
+def _line_counts(run_dir: Path) -> dict[str, int]:
+    counts = {}
+    for name in ("events.jsonl", "tags.jsonl", "network.jsonl"):
+        path = run_dir / name
+        counts[name] = path.read_bytes().count(b"\n") if path.exists() else 0
+    return counts
+
+
+def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[str, Any]:
+    p = run.params
+    fleet, stats_path, run_dir = folder / "fleet.yaml", folder / "sim_stats.json", folder / "run"
+    port = _free_udp_port()
+    sim = _start(
+        [
+            sys.executable, "-m", "sim_vehicle", "--count", p["vehicles"], "--scenario",
+            run.scenario, "--speedup", SPEEDUP, "--seed", run.seed, "--uwb", "tcp:0",
+            "--url", f"udpout:127.0.0.1:{port}", "--loss", p["loss"],
+            "--write-fleet", fleet, "--stats-json", stats_path,
+        ],
+        folder / "sim_vehicle.log", procs,
+    )  # fmt: skip
+    if not _wait(lambda: fleet.exists() or sim.poll() is not None, 120) or sim.poll() is not None:
+        raise RuntimeError(f"sim_vehicle did not start: {(folder / 'sim_vehicle.log').read_text()}")
+    _set_param(port, list(range(1, p["vehicles"] + 1)), *HOLD_PARAM, timeout=60.0)
+    base = [sys.executable, "-m", "gcs", "run", "--fleet", fleet, "--view", "lines"]
+    limit = ["--time-limit", MAVLINK_TIME_LIMIT_S]
+    first = _start([*base, "--out", run_dir, *limit], folder / "gcs-1.log", procs)
+    events = _Events(run_dir / "events.jsonl")
+    notes: list[str] = []
+    checkpoint = run_dir / "checkpoint.json"
+
+    def registered() -> int:
+        return sum(
+            e["event"] == "station_registered" and e["source"] == "engine" for e in events.read()
+        )
+
+    stations = _wait(
+        lambda: registered() >= RESTART_AFTER_STATIONS or first.poll() is not None,
+        WAIT_S, events.progress, DEPLOY_CAP_S,
+    )  # fmt: skip
+    if not stations or first.poll() is not None:
+        raise RuntimeError(f"no {RESTART_AFTER_STATIONS} stations before the kill")
+    marked = time.time()  # a checkpoint written after this holds those stations
+    _wait(lambda: checkpoint.exists() and checkpoint.stat().st_mtime > marked, 30)
+    first.kill()  # SIGKILL: no shutdown, no run_end, no land
+    first.wait()
+    killed_at = time.monotonic()
+    before = _line_counts(run_dir)
+    kept = registered()
+    second = _start(
+        [*base, "--resume", run_dir, "--exit-when-deployed", *limit], folder / "gcs-2.log", procs
+    )
+    resumed = _wait(
+        lambda: events.first(lambda e: e["event"] == "resumed") or second.poll() is not None,
+        WAIT_S, events.progress, DEPLOY_CAP_S,
+    )  # fmt: skip
+    back_s = (
+        round((time.monotonic() - killed_at) * SPEEDUP, 2) if isinstance(resumed, dict) else None
+    )
+    if not isinstance(resumed, dict):
+        notes.append("no resumed event")
+    code = _wait(lambda: second.poll() is not None, WAIT_S, events.progress, DEPLOY_CAP_S)
+    code = _stop(second, signal.SIGINT, WAIT_S) if not code else second.returncode
+    deployed_in = round((time.monotonic() - killed_at) * SPEEDUP, 2)
+    stats: dict[str, Any] = {}
+    _stop(sim, signal.SIGTERM, 60)
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        stats = json.loads(stats_path.read_text())
+    vehicles = stats.get("vehicles", [])
+    airborne = [v["sysid"] for v in vehicles if v["armed"] or v["position"][2] > 0.02]
+    lost, problems = check_logs(run_dir, before)
+    summary: dict[str, Any] = {}
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        summary = json.loads((run_dir / "summary.json").read_text())
+    restored = (
+        code == 0 and summary.get("los3_fraction") == 1.0 and bool(summary.get("localizable"))
+    )
+    reason = None
+    if not restored:
+        reason = "; ".join(
+            [*notes, f"exit {code}, los3 {summary.get('los3_fraction')}, "
+             f"localizable {summary.get('localizable')}"]
+        )  # fmt: skip
+    return _row(
+        run,
+        status="ok",
+        recoverable=True,  # every vehicle is still there: nothing but the GCS was lost
+        restored=restored,
+        restore_s=deployed_in if restored else None,
+        airborne_at_exit=len(airborne) if vehicles else None,
+        flying_at_end=None,
+        airborne_sysids=airborne,
+        collisions=int(summary.get("collisions", 0)),
+        sim_wall_contacts=sum(int(v.get("collisions", 0)) for v in vehicles),
+        hazard_incursions=0,
+        log_lines_lost=lost,
+        log_problems=problems,
+        reason=reason,
+        gcs_exit=code,
+        stations_before_kill=kept,
+        control_back_s=back_s,
+        stations=summary.get("base_stations"),
+        los3_fraction=summary.get("los3_fraction"),
+        folder=str(folder),
+    )
 
 
 # Fault kinds of the MAVLink runs: name -> how it is injected (None: not yet available).
@@ -352,8 +502,11 @@ MAVLINK_FAULTS: dict[str, str | None] = {
     "packet_loss": f"sim_vehicle --loss {PACKET_LOSS}",
     "link_flap": "sim_vehicle --flap PERIOD_S:DOWN_S",
     "station_silence": "sim_vehicle --uwb-silence station@usr1, after the first deployed",
-    "gcs_restart": None,  # gcs run --resume (branch resume): run_gcs_restart
+    "gcs_restart": "SIGKILL of gcs run mid-deployment, then gcs run --resume RUN_DIR",
 }
+RESTART_MIX = ("packet_loss", "gcs_restart")
+RESTART_AFTER_STATIONS = 5  # registered stations (the first three included) before the kill
+HOLD_PARAM = ("COM_FAIL_ACT_T", 300.0)  # PX4: hold this long after offboard loss, then land
 
 
 def _env() -> dict[str, str]:
@@ -431,8 +584,10 @@ class _Events:
         return sum(e.get("event") not in NOT_PROGRESS for e in self.read())
 
 
-def check_logs(run_dir: Path) -> tuple[int, list[str]]:
-    """Lines lost from a run directory's logs, and what else is wrong with them."""
+def check_logs(run_dir: Path, before: dict[str, int] | None = None) -> tuple[int, list[str]]:
+    """Lines lost from a run directory's logs, and what else is wrong with them. ``before``:
+    the lines each file had when an earlier ground station process of the run was killed
+    (its own ``run_end`` count then covers only what the last process wrote)."""
     lost, problems = 0, []
     lines: dict[str, int] = {}
     last: dict[str, Any] | None = None
@@ -461,7 +616,8 @@ def check_logs(run_dir: Path) -> tuple[int, list[str]]:
         lost += 1  # at least that line
     else:
         for name, written in (last.get("lines_written") or {}).items():
-            present = lines.get(name, 0) - (name == "events.jsonl")  # run_end itself
+            earlier = (before or {}).get(name, 0)
+            present = lines.get(name, 0) - (name == "events.jsonl") - earlier  # run_end too
             if present != written:
                 lost += max(0, written - present)
                 problems.append(f"{name}: {present} lines, {written} written")
@@ -829,6 +985,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=os.cpu_count() or 1, help="headless processes (0: here)"
     )
     p.add_argument(
+        "--restart-runs",
+        type=int,
+        default=None,
+        help=f"MAVLink runs with the GCS killed and resumed (default {RESTART_RUNS})",
+    )
+    p.add_argument(
         "--quick",
         action="store_true",
         help="a smoke run: 4 headless runs, 1 MAVLink run",
@@ -847,6 +1009,7 @@ class Settings:
     uavs: int | None
     mavlink_vehicles: int
     workers: int
+    restart_runs: int = 0
 
 
 def settings_of(args: argparse.Namespace) -> Settings:
@@ -861,6 +1024,9 @@ def settings_of(args: argparse.Namespace) -> Settings:
         uavs=args.uavs,
         mavlink_vehicles=args.mavlink_vehicles,
         workers=args.workers,
+        restart_runs=args.restart_runs
+        if args.restart_runs is not None
+        else (0 if quick else RESTART_RUNS),
     )
 
 
@@ -869,7 +1035,7 @@ def campaign(settings: Settings, out: Path | None = None) -> dict[str, Any]:
     start = time.perf_counter()
     runs = draw_campaign(
         settings.runs, settings.mavlink_runs, settings.seed, settings.scenario,
-        settings.uavs, settings.mavlink_vehicles,
+        settings.uavs, settings.mavlink_vehicles, settings.restart_runs,
     )  # fmt: skip
     headless = [r for r in runs if r.kind == "headless"]
     mavlink = [r for r in runs if r.kind == "mavlink"]
@@ -903,7 +1069,8 @@ def campaign(settings: Settings, out: Path | None = None) -> dict[str, Any]:
     with contextlib.ExitStack() as stack:
         base = out / "mavlink" if out else Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for run in mavlink:  # one at a time: each runs in real time on the shared cores
-            row = run_mavlink(run, base / f"run{run.index:03d}-seed{run.seed}")
+            runner = run_gcs_restart if "gcs_restart" in run.mix else run_mavlink
+            row = runner(run, base / f"run{run.index:03d}-seed{run.seed}")
             report(row)
             rows.append(row)
     wall = time.perf_counter() - start
@@ -985,7 +1152,7 @@ def figures_of(document: dict[str, Any]) -> dict[str, object]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     settings = settings_of(args)
-    if settings.runs < 0 or settings.mavlink_runs < 0 or settings.workers < 0:
+    if min(settings.runs, settings.mavlink_runs, settings.restart_runs, settings.workers) < 0:
         print("python -m bench faults: counts must be >= 0", file=sys.stderr)
         return 2
     document = campaign(settings, args.out)

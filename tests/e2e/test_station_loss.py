@@ -17,7 +17,9 @@ import signal
 from pathlib import Path
 
 import pytest
+import yaml
 
+from sim_vehicle.world import read_scenario_file
 from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
 
 # The plan spends the fleet on slivers as the map is explored, differently from run to run:
@@ -25,6 +27,19 @@ from tests.e2e.helpers import Gcs, Sim, assert_all_landed, wait_for
 # spares parked to fly again; 12 draw the landings out, so a retirement comes before the end.
 VEHICLES_AFTER = 10
 VEHICLES_DURING = 12
+
+
+RESERVE = 2  # law.stations.reserve_spares: spares held back for the repair when the cover allows
+
+
+def with_reserve(folder: Path, spares: int) -> Path:
+    """``small`` with ``spares`` held back by the plan (a scenario file in ``folder``)."""
+    raw, _ = read_scenario_file("small")
+    law = dict(raw.get("law") or {})
+    law["stations"] = dict(law.get("stations") or {}) | {"reserve_spares": spares}
+    path = folder / "small-reserve.yaml"
+    path.write_text(yaml.safe_dump(raw | {"law": law}, sort_keys=False))
+    return path
 
 
 # fault option, what sim_vehicle prints when it strikes, the GCS's reason
@@ -41,7 +56,11 @@ def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason
     again, the parked spares fly again (when the plan left any: then the cover must be whole
     in ground truth too) and it is deployed again."""
     option, struck = FAULTS[reason]
-    sim = Sim(tmp_path / "sim", "--seed", 2, option, "station@usr1", count=VEHICLES_AFTER)
+    scenario = with_reserve(tmp_path, RESERVE)
+    sim = Sim(
+        tmp_path / "sim", "--scenario", scenario, "--seed", 2, option, "station@usr1",
+        count=VEHICLES_AFTER,
+    )  # fmt: skip
     gcs = Gcs(sim.fleet_path, tmp_path / "run", "--time-limit", "240")
     try:
         first = gcs.wait_event(lambda e: e["event"] == "deployed", 300, "the first deployment")
@@ -53,7 +72,12 @@ def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason
             lambda e: e["event"] == "station_retired" and e["source"] == "gcs", 120, "the retire"
         )
         again = gcs.wait_event(
-            lambda e: e["event"] == "deployed" and e["t"] > retired["t"], 240, "the repair"
+            lambda e: (
+                (e["event"] == "deployed" and e["t"] > retired["t"])
+                or e["event"] in ("objective_failed", "run_end")
+            ),
+            240,
+            "the repair, or the end of the run",
         )
         gcs.proc.send_signal(signal.SIGINT)
         code = gcs.wait(180)
@@ -63,8 +87,16 @@ def test_failed_station_is_retired_and_the_cover_repaired(tmp_path: Path, reason
         sim.kill()
     out = gcs.output()
     assert "Traceback" not in out, out
-    assert code == 0, gcs.story()  # stopped after deployment
     assert retired["sysid"] == victim and retired["reason"] == reason, retired
+    if again["event"] != "deployed":
+        # The plan took every vehicle (even the reserve): no spare to fly, the repair cannot
+        # be made, and the GCS says so and lands everything. With a spare this is a failure.
+        assert not parked, gcs.story()
+        assert code == 1 and again["event"] == "objective_failed", gcs.story()
+        assert_all_landed(stats, sim.output())
+        print(f"retire ({reason}): victim {victim}, no spare parked: {again['reason']}")
+        return
+    assert code == 0, gcs.story()  # stopped after deployment
     if reason == "uwb_silent":
         assert 5.0 <= retired["silent_s"] < 8.0, retired  # station_silent_s 5, 0.1 s watch
     elif reason == "battery_critical":

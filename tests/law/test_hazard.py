@@ -292,6 +292,7 @@ def test_supervisor_declares_the_operators_hazard_to_the_filter_and_the_next_tic
         safety=SetpointSafety(mission, 2, 0.25),
         _engine_time=lambda: 12.5,
         _pending_hazards=[],
+        hazards_declared=[],
         say=said.append,
     )
     square = [[12, 2], [17, 2], [17, 10], [12, 10]]

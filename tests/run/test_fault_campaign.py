@@ -94,7 +94,7 @@ def test_quick_campaign_accounts_for_every_run_and_lands_everything(tmp_path: Pa
     assert table["total"]["runs"] == 5 and table["total"]["failed"] == 0
     assert table["headless: all"]["runs"] + table["mavlink: all"]["runs"] == 5
     assert table["total"]["airborne_at_exit"] == 0 and table["total"]["log_lines_lost"] == 0
-    assert "not run" in table["mavlink: gcs_restart"]["note"]
+    assert "mavlink: gcs_restart" not in table  # --quick draws no restart run (none claimed)
     verdicts = document["acceptance"]
     assert verdicts["0 vehicles airborne at exit"] and verdicts["0 log lines lost"]
     assert not any(">= 100" in k for k in verdicts)  # a smoke run claims no acceptance
