@@ -351,17 +351,7 @@ def gcs_resume_available() -> bool:
 
 def run_gcs_restart(run: Run, folder: Path) -> dict[str, Any]:
     """One GCS-restart run's row (see the module docstring). Never raises."""
-    folder.mkdir(parents=True, exist_ok=True)
-    procs: list[subprocess.Popen] = []
-    try:
-        return _run_gcs_restart(run, folder, procs)
-    except Exception as exc:
-        return _row(run, status="failed", error=f"{type(exc).__name__}: {exc}", folder=str(folder))
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    return _guarded(_run_gcs_restart, run, folder)
 
 
 def _set_param(port: int, sysids: list[int], name: str, value: float, timeout: float) -> None:
@@ -402,17 +392,7 @@ def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> d
     p = run.params
     fleet, stats_path, run_dir = folder / "fleet.yaml", folder / "sim_stats.json", folder / "run"
     port = _free_udp_port()
-    sim = _start(
-        [
-            sys.executable, "-m", "sim_vehicle", "--count", p["vehicles"], "--scenario",
-            run.scenario, "--speedup", SPEEDUP, "--seed", run.seed, "--uwb", "tcp:0",
-            "--url", f"udpout:127.0.0.1:{port}", "--loss", p["loss"],
-            "--write-fleet", fleet, "--stats-json", stats_path,
-        ],
-        folder / "sim_vehicle.log", procs,
-    )  # fmt: skip
-    if not _wait(lambda: fleet.exists() or sim.poll() is not None, 120) or sim.poll() is not None:
-        raise RuntimeError(f"sim_vehicle did not start: {(folder / 'sim_vehicle.log').read_text()}")
+    sim = _start_sim(run, folder, procs, port)
     _set_param(port, list(range(1, p["vehicles"] + 1)), *HOLD_PARAM, timeout=60.0)
     base = [sys.executable, "-m", "gcs", "run", "--fleet", fleet, "--view", "lines"]
     limit = ["--time-limit", MAVLINK_TIME_LIMIT_S]
@@ -632,10 +612,17 @@ def check_logs(run_dir: Path, before: dict[str, int] | None = None) -> tuple[int
 
 def run_mavlink(run: Run, folder: Path) -> dict[str, Any]:
     """One MAVLink run's row. Never raises: a failure is a row, its processes stopped."""
+    return _guarded(_run_mavlink, run, folder)
+
+
+def _guarded(
+    body: Callable[[Run, Path, list[subprocess.Popen]], dict[str, Any]], run: Run, folder: Path
+) -> dict[str, Any]:
+    """``body``'s row, or a failed row if it raises; every process it started is stopped."""
     folder.mkdir(parents=True, exist_ok=True)
     procs: list[subprocess.Popen] = []
     try:
-        return _run_mavlink(run, folder, procs)
+        return body(run, folder, procs)
     except Exception as exc:
         return _row(run, status="failed", error=f"{type(exc).__name__}: {exc}", folder=str(folder))
     finally:
@@ -655,6 +642,27 @@ def _start(cmd: list[object], log: Path, procs: list[subprocess.Popen]) -> subpr
     return proc
 
 
+def _start_sim(
+    run: Run, folder: Path, procs: list[subprocess.Popen], port: int, *faults: object
+) -> subprocess.Popen:
+    """``sim_vehicle`` for a MAVLink run (its vehicles, 20 % loss, the UWB console, sending to
+    ``port``) with ``faults`` options; returned once its fleet file is written."""
+    p = run.params
+    fleet = folder / "fleet.yaml"
+    sim = _start(
+        [
+            sys.executable, "-m", "sim_vehicle", "--count", p["vehicles"], "--scenario",
+            run.scenario, "--speedup", SPEEDUP, "--seed", run.seed, "--uwb", "tcp:0",
+            "--url", f"udpout:127.0.0.1:{port}", "--loss", p["loss"], *faults,
+            "--write-fleet", fleet, "--stats-json", folder / "sim_stats.json",
+        ],
+        folder / "sim_vehicle.log", procs,
+    )  # fmt: skip
+    if not _wait(lambda: fleet.exists() or sim.poll() is not None, 120) or sim.poll() is not None:
+        raise RuntimeError(f"sim_vehicle did not start: {(folder / 'sim_vehicle.log').read_text()}")
+    return sim
+
+
 def _stop(proc: subprocess.Popen, sig: int, timeout: float) -> int:
     if proc.poll() is None:
         proc.send_signal(sig)
@@ -672,18 +680,9 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
 
     p = run.params
     fleet, stats_path, run_dir = folder / "fleet.yaml", folder / "sim_stats.json", folder / "run"
-    sim = _start(
-        [
-            sys.executable, "-m", "sim_vehicle", "--count", p["vehicles"], "--scenario",
-            run.scenario, "--speedup", SPEEDUP, "--seed", run.seed, "--uwb", "tcp:0",
-            "--url", f"udpout:127.0.0.1:{_free_udp_port()}", "--loss", p["loss"],
-            "--flap", p["flap"], "--uwb-silence", "station@usr1",
-            "--write-fleet", fleet, "--stats-json", stats_path,
-        ],
-        folder / "sim_vehicle.log", procs,
-    )  # fmt: skip
-    if not _wait(lambda: fleet.exists() or sim.poll() is not None, 120) or sim.poll() is not None:
-        raise RuntimeError(f"sim_vehicle did not start: {(folder / 'sim_vehicle.log').read_text()}")
+    sim = _start_sim(
+        run, folder, procs, _free_udp_port(), "--flap", p["flap"], "--uwb-silence", "station@usr1"
+    )
     doc = yaml.safe_load(fleet.read_text())
     doc["uwb"] = dict(doc["uwb"]) | {"station_silent_s": STATION_SILENT_S}
     fleet.write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -304,21 +304,31 @@ class SimVehicleApp:
         self._warm_up()
 
     def _add_battery_fault(self, fault: FaultTrigger) -> None:
-        """Check the battery fault's trigger once a simulated second; fail the pack it hits."""
-        fleet = self.fleet
+        """Fail the battery of the vehicle ``fault`` hits."""
 
-        def check(t: float) -> None:
-            if fault.hit is not None:
-                return
-            sysid = fault.fired(t, fleet, fleet.on_ground_mask() & ~fleet.motors)
-            if sysid is not None:
-                fleet.vehicles[list(fleet.sysids).index(sysid)].fail_battery()
-                print(f"sim_vehicle: battery of sysid {sysid} failed at t = {t:.1f} s", flush=True)
+        def strike(i: int, sysid: int, t: float) -> None:
+            self.fleet.vehicles[i].fail_battery()
+            print(f"sim_vehicle: battery of sysid {sysid} failed at t = {t:.1f} s", flush=True)
 
-        self.simulator.add_periodic(1.0, check)
+        self._add_vehicle_fault(fault, strike)
 
     def _add_kick(self, fault: FaultTrigger) -> None:
-        """Check the kick's trigger once a simulated second; push the vehicle it hits."""
+        """Push the vehicle ``fault`` hits KICK_M along the floor."""
+
+        def strike(i: int, sysid: int, t: float) -> None:
+            to = self.fleet.kick(i, KICK_M)
+            print(
+                f"sim_vehicle: sysid {sysid} kicked to ({to[0]:.2f}, {to[1]:.2f}) at t = {t:.1f} s",
+                flush=True,
+            )
+
+        self._add_vehicle_fault(fault, strike)
+
+    def _add_vehicle_fault(
+        self, fault: FaultTrigger, strike: Callable[[int, int, float], None]
+    ) -> None:
+        """Check ``fault``'s trigger once a simulated second; once it fires, ``strike``
+        (vehicle index, system id, t) the vehicle it hit, once."""
         fleet = self.fleet
 
         def check(t: float) -> None:
@@ -326,12 +336,7 @@ class SimVehicleApp:
                 return
             sysid = fault.fired(t, fleet, fleet.on_ground_mask() & ~fleet.motors)
             if sysid is not None:
-                to = fleet.kick(list(fleet.sysids).index(sysid), KICK_M)
-                print(
-                    f"sim_vehicle: sysid {sysid} kicked to ({to[0]:.2f}, {to[1]:.2f}) at "
-                    f"t = {t:.1f} s",
-                    flush=True,
-                )
+                strike(list(fleet.sysids).index(sysid), sysid, t)
 
         self.simulator.add_periodic(1.0, check)
 
