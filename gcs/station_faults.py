@@ -9,8 +9,13 @@ sensor's health bit) and HEARTBEAT (``system_status``). A station is retired
   ``station_min_battery_percent``): it will not last, so it is replaced while it still works
   (reason ``battery_critical``);
 - the battery sensor present and enabled but unhealthy (``battery_critical``); or
-- ``system_status`` CRITICAL or EMERGENCY: its autopilot is in a failsafe or has found a
-  fault (reason ``vehicle_fault``).
+- a HEARTBEAT ``system_status`` that its autopilot uses for a fault (reason
+  ``vehicle_fault``; :attr:`vehicle_bridge.autopilots.Autopilot.fault_states`): CRITICAL or
+  EMERGENCY on PX4 (it reports CRITICAL only armed, in a failsafe), EMERGENCY alone on
+  ArduPilot, whose CRITICAL means any failsafe flag, radio and GCS link loss included
+  (``GCS_MAVLINK_Copter::vehicle_system_status``): a landed station with no RC transmitter or
+  a lossy uplink still ranges, and its battery failsafe clears the SYS_STATUS battery health
+  bit, judged above.
 
 An unknown remaining charge (−1) never counts. The persistence keeps a single bad report (a
 voltage sag under load, a bit flipped on the link) from retiring a working station.
@@ -23,7 +28,6 @@ import math
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 PERSIST_S = 2.0  # a condition must hold this long (vehicle time) to retire
-FAULT_STATES = {mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY}
 BATTERY_SENSOR = mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 
 
@@ -56,9 +60,10 @@ class StationFaults:
         *,
         battery_percent: int | None,
         battery_unhealthy: bool,
-        system_status: int | None,
+        vehicle_fault: int | None,
     ) -> None:
-        """The vehicle's latest reports at vehicle time ``t``."""
+        """The vehicle's latest reports at vehicle time ``t``; ``vehicle_fault`` the
+        heartbeat's ``system_status`` if its autopilot means a fault by it, else None."""
         sysid = int(sysid)
         if sysid not in self.watched:
             return
@@ -68,8 +73,8 @@ class StationFaults:
             battery_percent is not None and 0 <= battery_percent <= self.min_battery_percent
         ):
             found = ("battery_critical", {"battery_percent": battery_percent})
-        elif system_status in FAULT_STATES:
-            found = ("vehicle_fault", {"system_status": int(system_status)})
+        elif vehicle_fault is not None:
+            found = ("vehicle_fault", {"system_status": int(vehicle_fault)})
         if found is None:
             self._since.pop(sysid, None)
             return
@@ -93,11 +98,12 @@ class StationFaults:
         return found
 
 
-def reports_of(sys_status, system_status: int | None) -> dict:
-    """:meth:`StationFaults.report`'s keywords from a SYS_STATUS message (or None) and the
-    heartbeat's ``system_status``."""
+def reports_of(sys_status, system_status: int | None, fault_states: frozenset[int]) -> dict:
+    """:meth:`StationFaults.report`'s keywords from a SYS_STATUS message (or None), the
+    heartbeat's ``system_status`` and the states the vehicle's autopilot means a fault by."""
+    fault = system_status if system_status in fault_states else None
     if sys_status is None:
-        return {"battery_percent": None, "battery_unhealthy": False, "system_status": system_status}
+        return {"battery_percent": None, "battery_unhealthy": False, "vehicle_fault": fault}
     monitored = (
         sys_status.onboard_control_sensors_present & sys_status.onboard_control_sensors_enabled
     )
@@ -107,5 +113,5 @@ def reports_of(sys_status, system_status: int | None) -> dict:
     return {
         "battery_percent": int(sys_status.battery_remaining),
         "battery_unhealthy": unhealthy,
-        "system_status": system_status,
+        "vehicle_fault": fault,
     }

@@ -71,7 +71,12 @@ class UwbPositioning:
         by_sysid = {s.sysid: s for s in self.uavs}
         for sysid in list(self.station_faults.watched):
             slot = by_sysid[sysid]
-            reports = reports_of(self.sys_status.get(sysid), slot.vehicle.telemetry.system_status)
+            vehicle = slot.vehicle
+            reports = reports_of(
+                self.sys_status.get(sysid),
+                vehicle.telemetry.system_status,
+                vehicle.autopilot.fault_states,
+            )
             self.station_faults.report(sysid, t, **reports)
         for sysid, reason, detail in self.station_faults.failing(t):
             what = (

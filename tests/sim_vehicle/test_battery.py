@@ -42,9 +42,9 @@ def test_sim_vehicle_reports_a_failed_battery_as_its_autopilot_would(start_sim, 
     assert text.severity == M.MAV_SEVERITY_CRITICAL
     status = gcs.recv("SYS_STATUS", 2, lambda m: m.battery_remaining < 50, timeout=10)
     assert status.battery_remaining == 4
-    assert reports_of(status, None)["battery_unhealthy"] is True
+    assert reports_of(status, None, frozenset())["battery_unhealthy"] is True
     gcs.recv("HEARTBEAT", 2, lambda m: m.system_status == M.MAV_STATE_CRITICAL, timeout=10)
     other = gcs.recv("SYS_STATUS", 1, timeout=10)
-    assert other.battery_remaining == 100 and not reports_of(other, None)["battery_unhealthy"]
+    assert other.battery_remaining == 100 and not reports_of(other, None, frozenset())["battery_unhealthy"]
     beat = gcs.recv("HEARTBEAT", 1, timeout=10)
     assert beat.system_status == M.MAV_STATE_STANDBY

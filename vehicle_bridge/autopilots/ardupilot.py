@@ -76,6 +76,10 @@ class ArduPilot(Autopilot):
     obstacle_message: ClassVar[str] = "DISTANCE_SENSOR"
     # Its EKF's readiness; SRx_EXTRA3, which carries it, is 0 on a SITL's SERIAL0.
     preflight_rates: ClassVar[dict[str, float]] = {"EKF_STATUS_REPORT": 2.0}
+    # CRITICAL is any failsafe flag, RC and GCS link loss included, armed or not
+    # (GCS_MAVLINK_Copter::vehicle_system_status): no fault of the vehicle itself. A battery
+    # failsafe also clears SYS_STATUS's battery health bit.
+    fault_states: ClassVar[frozenset[int]] = frozenset({mavlink.MAV_STATE_EMERGENCY})
     obstacle_setup_hint: ClassVar[str] = (
         "configure a proximity sensor (PRX1_TYPE; in SITL 10 measures to the polygon fence: "
         "`python -m sim_vehicle.companion --upload-fence`), or run a companion lidar sending "

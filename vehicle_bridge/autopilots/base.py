@@ -44,6 +44,12 @@ class Autopilot:
         "lidar (component 196 or 158) sending OBSTACLE_DISTANCE"
     )
 
+    #: HEARTBEAT ``system_status`` values by which this autopilot reports a fault of its own
+    #: (a landed base station with one is retired).
+    fault_states: ClassVar[frozenset[int]] = frozenset(
+        {mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY}
+    )
+
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         """Human-readable mode name of a HEARTBEAT."""
         return f"custom_{custom_mode}"
