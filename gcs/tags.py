@@ -17,6 +17,14 @@ registered base station (whichever of the two reported it):
    from, fix after fix, restarts the tracker there (a filter locked onto a wrong solution gates
    the right ranges out). A tracker whose σ grows past ``LOST_STD_M`` (no usable ranges) is
    dropped: no estimate is better than a wrong one.
+5. The tag is on this floor: given the floor outline (the mission's, never its obstacles), a
+   fix more than ``OUTSIDE_M`` outside it does not start a tracker, and a tracker that wanders
+   that far out is restarted at the current fix (dropped if there is none). With three
+   anchors close together in the start box, the ranges to a tag across the floor fit two
+   points, the tag and its mirror image behind the anchors; when the tag's links all go NLOS
+   for a moment, a tracker coasting on a few biased ranges can slide onto the mirror and keep
+   it, every range agreeing, until a fourth station is up (measured on ``small``, 3 start-box
+   anchors, realistic UWB model: 10–15 m off for the rest of the walk in 1 seed of 20).
 
 Times are the module's (``NodeFrame.time_s``): the console's synchronised system time.
 :class:`UwbFeed` is the edge: a ``uwb_driver.UwbReader`` and ``Notifier`` delivering frames on
@@ -31,6 +39,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from gcs.positioning import TagTracker, locate_batch, select_anchors
 from uwb_driver import Notifier, RangeFilterBank, UwbReader
@@ -43,6 +52,7 @@ CHECK_HDOP, CHECK_ANCHORS = 3.0, 4  # a fix this good can overrule a diverged tr
 DIVERGED_M = 1.0  # ...that sits more than this (plus 3σ) from it...
 DIVERGED_FIXES = 2  # ...at this many fixes in a row
 LOST_STD_M = 5.0  # a tracker coasting without ranges this long is dropped (the tag is lost)
+OUTSIDE_M = 1.0  # a fix or a tracker this far outside the floor outline is a wrong solution
 
 
 @dataclass(frozen=True)
@@ -102,7 +112,12 @@ class TagPositioning:
         tag_height_m: float = 1.2,
         anchor_height_m: float = 0.1,
         sigma_m: float = 0.1,
+        floor: Iterable[tuple[float, float]] | None = None,
     ) -> None:
+        """``floor``: the floor outline (x, y) m a tag must be on (None: anywhere)."""
+        self.floor = None if floor is None else shapely.Polygon(list(floor)).buffer(OUTSIDE_M)
+        if self.floor is not None:
+            shapely.prepare(self.floor)
         self.vehicle_nodes = frozenset(int(n) for n in vehicle_nodes)
         self.dz2 = (tag_height_m - anchor_height_m) ** 2
         self.sigma_m = sigma_m
@@ -113,7 +128,7 @@ class TagPositioning:
         self.estimates: dict[int, TagEstimate] = {}
         self.frames = 0
         self.ranges_used = 0
-        self.restarts = 0  # trackers restarted at a fix they had diverged from
+        self.restarts = 0  # trackers restarted at a fix they had diverged from (or off the floor)
         self.range_offset_m = 0.0  # the network's calibrated LOS offset, off every range
 
     def set_anchor(
@@ -179,6 +194,9 @@ class TagPositioning:
             state = self.tags[tag] = _Tag()
         return state
 
+    def _on_floor(self, xy: tuple[float, float] | np.ndarray) -> bool:
+        return self.floor is None or bool(shapely.contains_xy(self.floor, xy[0], xy[1]))
+
     def _diverged(self, state: _Tag) -> bool:
         """The tracker and a well-conditioned fix disagree, fix after fix: the tracker has
         locked onto a wrong solution (e.g. started on few anchors) and gates the good ranges
@@ -194,6 +212,14 @@ class TagPositioning:
             state.disagree = 0
         return state.disagree >= DIVERGED_FIXES
 
+    def _restart(self, state: _Tag) -> None:
+        """Drop a tracker gone wrong (returns None, the tracker now); the caller starts a new
+        one at the fix, if there is one."""
+        self.restarts += 1
+        state.disagree = 0
+        state.tracker = None
+        return None
+
     def _fix(self, state: _Tag, t: float) -> None:
         """A one-shot fix from every anchor's latest smoothed range (numpy, no scipy)."""
         state.fix_time = t
@@ -207,7 +233,7 @@ class TagPositioning:
         used, los = select_anchors(ranges, nlos, "all_los")
         fix = locate_batch(pos, ranges, used, self.sigma_m, los_count=los)
         p = fix.position[0]
-        ok = bool(np.isfinite(p).all())
+        ok = bool(np.isfinite(p).all()) and self._on_floor(p)  # off the floor: the mirror
         state.fix_used = int(fix.used[0].sum())
         state.fix = (
             (float(p[0]), float(p[1])) if ok else None,
@@ -226,14 +252,8 @@ class TagPositioning:
             self._fix(state, t)
         fix, hdop, count, los = state.fix
         if tracker is not None and fresh_fix and self._diverged(state):
-            self.restarts += 1
-            state.disagree = 0
-            tracker = state.tracker = None
-        if tracker is None:
-            if fix is None or hdop > START_HDOP:
-                return None
-            tracker = state.tracker = TagTracker(np.array(fix), sigma_m=self.sigma_m)
-        else:
+            tracker = self._restart(state)  # None: started again below
+        if tracker is not None:
             dt = t - state.last_time
             if dt > 0:
                 tracker.predict(dt)
@@ -241,6 +261,13 @@ class TagPositioning:
                 cov = self.anchor_cov[anchor]
                 if tracker.update_range(self.anchors[anchor], r, hint, cov).applied:
                     self.ranges_used += 1
+            if not self._on_floor(tracker.position):  # slid onto the mirror image
+                tracker = self._restart(state)
+        if tracker is None:
+            if fix is None or hdop > START_HDOP:
+                self.estimates.pop(tag, None)  # (re)started with no fix to start from
+                return None
+            tracker = state.tracker = TagTracker(np.array(fix), sigma_m=self.sigma_m)
         state.last_time = t
         p, v = tracker.position, tracker.velocity
         cov = tracker.covariance[:2, :2]

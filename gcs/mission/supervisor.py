@@ -171,6 +171,7 @@ class Supervisor(
             tag_height_m=uwb.tag_height_m,
             anchor_height_m=uwb.anchor_height_m,
             sigma_m=uwb.range_sigma_m,
+            floor=mission.area,
         )
         self.network_solver = NetworkService(
             LiveNetwork(uwb.range_sigma_m), self._on_network_solution, self._on_network_error

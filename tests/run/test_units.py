@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 import yaml
 
 from gcs.fleet import FleetFileError, load_fleet
@@ -53,6 +54,31 @@ def test_tags_tracked_from_console_frames(console) -> None:
     assert seen == {200}  # anchors ranging each other are never taken for tags
     assert np.median(errors) < 0.2 and np.percentile(errors, 95) < 0.6, np.median(errors)
     assert fixes and all(h < 10 for h in fixes)
+
+
+def test_a_tag_is_never_placed_off_the_floor() -> None:
+    """Three start-box anchors, the tag walking across the floor: when its links all go NLOS,
+    a tracker coasting on a few biased ranges slid onto the mirror image behind the anchors
+    (every range fits it) and stayed there, 10-15 m off, until the end of the walk (this
+    seed). Given the floor outline, a tracker off the floor is restarted at the fix."""
+    world = load_world("small")
+    bases = [(2.787, 11.966), (3.898, 7.929), (1.538, 7.912)]  # an e2e run's start box
+    nodes = ScenarioNodes(world, bases)
+    engine = ConsoleEngine(world, nodes, UwbErrorModel(), tag_rate_hz=20, seed=5)
+    floor = shapely.Polygon(world.spec.area).buffer(1.0)
+    positioning = TagPositioning([], floor=world.spec.area)
+    for k, xy in enumerate(bases):
+        positioning.set_anchor(k + 1, xy)
+    errors = []
+    for step in range(200, 1000):
+        t = step * 0.05
+        for frame in engine.frames(t):
+            for est in positioning.on_frame(frame):
+                assert floor.contains(shapely.Point(est.position)), (t, est)
+                errors.append(math.dist(est.position, nodes.tags[200].position(t)))
+    errors = np.array(errors)
+    assert positioning.restarts >= 1
+    assert np.median(errors) < 0.3 and (errors > 3.0).mean() < 0.08, (errors > 3.0).mean()
 
 
 def test_unregistered_nodes_are_not_anchors(console) -> None:

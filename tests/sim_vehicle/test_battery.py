@@ -45,6 +45,9 @@ def test_sim_vehicle_reports_a_failed_battery_as_its_autopilot_would(start_sim, 
     assert reports_of(status, None, frozenset())["battery_unhealthy"] is True
     gcs.recv("HEARTBEAT", 2, lambda m: m.system_status == M.MAV_STATE_CRITICAL, timeout=10)
     other = gcs.recv("SYS_STATUS", 1, timeout=10)
-    assert other.battery_remaining == 100 and not reports_of(other, None, frozenset())["battery_unhealthy"]
+    assert (
+        other.battery_remaining == 100
+        and not reports_of(other, None, frozenset())["battery_unhealthy"]
+    )
     beat = gcs.recv("HEARTBEAT", 1, timeout=10)
     assert beat.system_status == M.MAV_STATE_STANDBY
