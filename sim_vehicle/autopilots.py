@@ -651,6 +651,12 @@ class ArduPilotVehicle(Vehicle):
     def gcs_timeout(self) -> float:
         return self.params["FS_GCS_TIMEOUT"] if self.params["FS_GCS_ENABLE"] else math.inf
 
+    def reports_critical(self, now: float) -> bool:
+        # Any failsafe flag, armed or not (GCS_MAVLINK_Copter::vehicle_system_status); the GCS
+        # one (Copter::failsafe_gcs_check) is set while SYSID_MYGCS is unheard, landed too.
+        unheard = self.gcs_seen and now - self.last_gcs_t > self.gcs_timeout()
+        return unheard or super().reports_critical(now)
+
     def on_gcs_lost(self, now: float) -> None:
         def land() -> None:
             if self.fleet.on_ground(self.index):

@@ -273,9 +273,13 @@ class Vehicle:
         self._last_text[text] = now
         self.send(M.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
 
+    def reports_critical(self, now: float) -> bool:
+        """HEARTBEAT system_status CRITICAL: a failsafe under way, or a critical battery."""
+        return self.failsafe is not None or self.battery.critical
+
     def send_heartbeat(self) -> None:
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        if self.failsafe or self.battery.critical:
+        if self.reports_critical(self.fleet.time):
             status = M.MAV_STATE_CRITICAL
         self.send(
             M.MAVLink_heartbeat_message(

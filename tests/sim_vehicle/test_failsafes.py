@@ -125,6 +125,26 @@ def test_gcs_heartbeat_loss_lands(start_sim, open_gcs, flavor, timeout_s, land_m
 
 
 @pytest.mark.timeout(120)
+def test_ardupilot_on_the_floor_reports_critical_while_its_gcs_is_unheard(
+    start_sim, open_gcs
+) -> None:
+    """ArduCopter sets its GCS failsafe flag disarmed on the floor too, and reports CRITICAL
+    while it is set: not a fault of the vehicle (gcs.station_faults does not retire on it)."""
+    sim, gcs = launch(start_sim, open_gcs, "ardupilot")
+    sim_time(gcs)  # its EKF warmed up: it reports a position, and the clock with it
+    assert gcs.wait_heartbeat(1).system_status == M.MAV_STATE_STANDBY
+    gcs.stop_heartbeats()
+    lost_at = sim_time(gcs)
+    gcs.recv("HEARTBEAT", 1, lambda m: m.system_status == M.MAV_STATE_CRITICAL, timeout=20)
+    assert sim_time(gcs) - lost_at >= 5.0 - 1.0  # FS_GCS_TIMEOUT
+    hb = gcs.wait_heartbeat(1)
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    gcs.start_heartbeats(SPEEDUP)
+    gcs.recv("HEARTBEAT", 1, lambda m: m.system_status == M.MAV_STATE_STANDBY, timeout=20)
+    sim.stop()
+
+
+@pytest.mark.timeout(120)
 def test_no_gcs_failsafe_before_a_gcs_heartbeat_was_seen(start_sim, open_gcs) -> None:
     sim, gcs = launch(start_sim, open_gcs, "ardupilot", heartbeats=False)
     ap_airborne(gcs)
