@@ -46,6 +46,10 @@ WALL_COST, WALL_COST_RANGE_M = 3.0, 1.5  # moves next to a wall cost up to 4× t
 IDLE_REACH_M = 15.0  # UAVs without a target of their own go no farther for work than this
 KEEP_RIGHT_REACH_M, KEEP_RIGHT_SPEED = 4.0, 0.6  # oncoming UAVs this close: sidestep, m/s
 STUCK_AFTER_S = 5.0  # a UAV this long without getting closer to its goal gets a new path
+# A spare sent home that has not got closer for this long once the cover is met (new paths
+# tried meanwhile: hovering at a pillar's corner, its path and the wall's push in balance)
+# lands where it is: it is only a spare, and the run ends once every vehicle is down.
+SPARE_STALL_S = 3 * STUCK_AFTER_S
 # A lost vehicle is still in the air for a while (hovering, or a failsafe landing from takeoff
 # altitude): the others brake for it, at the position it is reported at, this long.
 LOST_OBSTACLE_S = 10.0
@@ -252,6 +256,7 @@ class DeploymentEngine(StationRepair):
         self._reachable_cache = np.zeros(self.belief.shape, dtype=bool)
         self._progress: dict[int, tuple[float, float]] = {}  # UAV → (best distance, since)
         self._returning_since: dict[int, float] = {}  # spare → when it was sent home
+        self._return_progress: dict[int, tuple[float, float]] = {}  # spare → (best d, since)
         self._regained_spare = False  # a UAV came back to EXPLORE (see on_regained)
         self._spares_home_requested = False  # see request_spares_home
         self._take_off_pending: list[int] = []  # landed UAVs to re-launch at the next tick
@@ -728,8 +733,10 @@ class DeploymentEngine(StationRepair):
                     continue
                 if at_goal and still:
                     self._land(t, uav, commands)
-                elif t - max(self.cover_time, self._returning_since.get(uav, t)) > (
-                    st.site_timeout_s
+                elif (
+                    self._return_stalled(uav, t, positions[uav])
+                    or t - max(self.cover_time, self._returning_since.get(uav, t))
+                    > st.site_timeout_s
                 ):
                     # Its slot is out of reach (blocked, or it is stuck): it lands where it is.
                     self._land(t, uav, commands, in_place=True)
@@ -803,6 +810,15 @@ class DeploymentEngine(StationRepair):
         self._allocate_exploration(t, positions, targets)
         self._reachable_cache = reachable
         self._plan(t, positions, reachable)
+
+    def _return_stalled(self, uav: int, t: float, position: np.ndarray) -> bool:
+        """A spare going home (the cover met) that has come no closer for SPARE_STALL_S."""
+        d = math.dist(position, self.goal[uav])
+        best, since = self._return_progress.get(uav, (math.inf, t))
+        if d < best - 0.5 or self._returning_since.get(uav, t) > since:
+            self._return_progress[uav] = (d, t)  # closer, or sent home again since
+            return False
+        return t - max(since, self.cover_time) > SPARE_STALL_S
 
     def _unstick(self, t: float, positions: np.ndarray) -> None:
         """New paths for UAVs whose distance to their goal has not shrunk for a while.

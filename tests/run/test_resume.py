@@ -290,6 +290,35 @@ def test_a_landing_ordered_before_a_relaunch_got_up_waits_for_it(tmp_path: Path)
     sup.run_dir.close()
 
 
+def test_a_spare_stalled_on_its_way_home_lands_where_it_is() -> None:
+    """A spare sent home that comes no closer once the cover is met (seen over MAVLink: held
+    at the pillar's corner on `small`, its path and the wall's push in balance, for 90 s, past
+    the time limit) lands where it is after SPARE_STALL_S; one still getting closer does not."""
+    from gcs.deployment import SPARE_STALL_S
+
+    _, mission = load_scenario("small")
+    engine = DeploymentEngine(mission, np.array(STARTS))
+    stations = [(0, STARTS[0]), (1, STARTS[1]), (2, STARTS[2])]
+    seed_engine(engine, EngineSeed([0, 1, 2], stations, engine_with_a_map()[1]), 0.0)
+    positions = np.array(STARTS, dtype=float)
+    positions[3:] = [[14.0, 12.5], [10.0, 16.0]]  # far from home, both
+    engine.step(0.0, positions, np.zeros((5, 2)), 0.1)
+    engine._send_spares_home(1.0, positions)
+    assert list(engine.phase[3:]) == [Phase.RETURN, Phase.RETURN]
+    engine.cover_time = 2.0
+    goal = engine.goal[4].copy()
+    landed: list[int] = []
+    t = 2.0
+    while t < 2.0 + SPARE_STALL_S + 2.0 and not landed:
+        t += 0.5
+        positions[4] += 0.2 * 0.5 * (goal - positions[4]) / np.linalg.norm(goal - positions[4])
+        landed = engine.step(t, positions, np.zeros((5, 2)), 0.5).land
+    assert landed == [3] and SPARE_STALL_S < t - 2.0 <= SPARE_STALL_S + 1.0, (landed, t)
+    assert engine.phase[4] is Phase.RETURN  # getting closer: it flies on home
+    (event,) = [e for e in engine.events if e.kind == "land_spare" and e.uav == 3]
+    assert event.detail.get("in_place") is True, event.detail
+
+
 def test_more_spares_than_home_slots_land_where_they_are() -> None:
     """A restart (or a repair) that flew a parked spare again can leave more spares than home
     slots: those without one hold where they are and land there once the cover is met,
