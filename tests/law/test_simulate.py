@@ -8,8 +8,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from gcs.deployment import PLAN_STEPS_PER_TICK
 from gcs.simulate import simulate
+from gcs.site_plan import PLAN_STEPS_PER_TICK
 from sim_vehicle.world import World, load_world
 from tests.util import module_command, subprocess_env
 
