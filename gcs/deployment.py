@@ -711,15 +711,18 @@ class DeploymentEngine(SitePlanning, StationRepair):
         for uav, at_goal, still, old, cell in zip(idx, near, slow, stale, goal_cells, strict=True):
             phase = self.phase[uav]
             if phase is Phase.RETURN:
-                # Spares hover at home until the cover is met: a site given up needs a UAV.
-                if self.cover_time is None:
+                # Spares hover at home until the cover is met: a site given up needs a UAV. In
+                # a repair they land: hovering in the start box they wall off the sites a lost
+                # surveyed station leaves there, and every repair plan flies them again.
+                if self.cover_time is None and not self._repairing:
                     continue
+                met = -math.inf if self.cover_time is None else self.cover_time
+                since = max(met, self._returning_since.get(uav, t))
                 if at_goal and still:
                     self._land(t, uav, commands)
                 elif (
-                    self._return_stalled(uav, t, positions[uav])
-                    or t - max(self.cover_time, self._returning_since.get(uav, t))
-                    > st.site_timeout_s
+                    self._return_stalled(uav, t, positions[uav], since)
+                    or t - since > st.site_timeout_s
                 ):
                     # Its slot is out of reach (blocked, or it is stuck): it lands where it is.
                     self._land(t, uav, commands, in_place=True)
@@ -794,14 +797,15 @@ class DeploymentEngine(SitePlanning, StationRepair):
         self._reachable_cache = reachable
         self._plan(t, positions, reachable)
 
-    def _return_stalled(self, uav: int, t: float, position: np.ndarray) -> bool:
-        """A spare going home (the cover met) that has come no closer for SPARE_STALL_S."""
+    def _return_stalled(self, uav: int, t: float, position: np.ndarray, start: float) -> bool:
+        """A spare going home that has come no closer for SPARE_STALL_S since ``start`` (the
+        cover met, or it was sent home in a repair)."""
         d = math.dist(position, self.goal[uav])
         best, since = self._return_progress.get(uav, (math.inf, t))
         if d < best - 0.5 or self._returning_since.get(uav, t) > since:
             self._return_progress[uav] = (d, t)  # closer, or sent home again since
             return False
-        return t - max(since, self.cover_time) > SPARE_STALL_S
+        return t - max(since, start) > SPARE_STALL_S
 
     def _unstick(self, t: float, positions: np.ndarray) -> None:
         """New paths for UAVs whose distance to their goal has not shrunk for a while.

@@ -71,6 +71,24 @@ def test_retired_stations_are_repaired_with_a_localisable_order():
     assert min(views[3:]) >= 3
 
 
+def test_a_surveyed_station_lost_is_repaired_with_the_spares_landed():
+    """Paper seed 330 (the fault campaign's), five stations retired once deployed, one of them
+    of the surveyed three: the chain is judged again from the first three survivors and 56
+    stations wait unlocated. The spares sent home used to hover in the start box until the
+    cover was met; the repair's site there, next to the lost station, was walled off by them
+    and the repair stalled with 11 vehicles flying at the 240 s limit. In a repair they land,
+    and each repair plan flies them again."""
+    from gcs.deployment import Phase
+
+    result = simulate(load_world("paper"), seed=330, faults=Faults(retire_stations=5))
+    engine, summary = result.engine, result.summary
+    retired = {e.uav for e in engine.events if e.kind == "station_retired"}
+    assert retired & set(engine.first_three), "no surveyed station retired: not exercised"
+    assert summary["cover_restored"] is True, summary["not_restored_reason"]
+    assert summary["collisions"] == 0 and summary["time_to_restore_s"] < 120
+    assert Phase.RETURN not in set(engine.phase) and summary["settled_time_s"] is not None
+
+
 def test_a_vehicle_lost_en_route_has_its_site_reassigned():
     world = load_world("small")
     # A loss just after the first plan strikes a UAV flying to its site (the plan's time is
