@@ -462,8 +462,7 @@ def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> d
         airborne_at_exit=len(airborne) if vehicles else None,
         flying_at_end=None,
         airborne_sysids=airborne,
-        collisions=int(summary.get("collisions", 0)),
-        sim_wall_contacts=sum(int(v.get("collisions", 0)) for v in vehicles),
+        **_collisions(summary, vehicles),
         hazard_incursions=0,
         log_lines_lost=lost,
         log_problems=problems,
@@ -772,8 +771,7 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
         airborne_at_exit=len(airborne) if vehicles else None,
         flying_at_end=None,
         airborne_sysids=airborne,
-        collisions=int(summary.get("collisions", 0)),
-        sim_wall_contacts=sum(int(v.get("collisions", 0)) for v in vehicles),
+        **_collisions(summary, vehicles),
         hazard_incursions=0,
         log_lines_lost=lost,
         log_problems=problems,
@@ -793,6 +791,21 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
 
 
 # ----- the table ---------------------------------------------------------------------------
+def _collisions(summary: dict[str, Any], vehicles: list[dict[str, Any]]) -> dict[str, int]:
+    """Collisions of a MAVLink run by the simulator's truth: its wall contacts and its
+    UAV-UAV contact pairs (each vehicle of a pair counts it). ``gcs_collisions`` is what the
+    GCS counted on the positions it was told, which a lossy link leaves stale: one frame of
+    two vehicles 0.49 m apart by their last reports (0.5 m is a contact), none in truth."""
+    walls = sum(int(v.get("collisions", 0)) for v in vehicles)
+    pairs = sum(int(v.get("uav_contacts", 0)) for v in vehicles) // 2
+    return {
+        "collisions": walls + pairs,
+        "sim_wall_contacts": walls,
+        "sim_uav_contacts": pairs,
+        "gcs_collisions": int(summary.get("collisions", 0)),
+    }
+
+
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.1f}"
 
@@ -906,6 +919,11 @@ def failures(rows: list[dict[str, Any]]) -> list[str]:
         if r["collisions"] or r.get("hazard_incursions"):
             out.append(
                 f"COLLISIONS {what}: {r['collisions']}, incursions {r.get('hazard_incursions')}"
+            )
+        if r.get("gcs_collisions", 0) > r["collisions"]:
+            out.append(
+                f"gcs-counted contacts {what}: {r['gcs_collisions']} on reported positions, "
+                f"{r['collisions']} in the simulator's truth"
             )
         if r.get("log_lines_lost") or r.get("log_problems"):
             out.append(f"LOG {what}: {r['log_lines_lost']} lost; {r.get('log_problems')}")
