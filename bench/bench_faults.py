@@ -354,20 +354,29 @@ def run_gcs_restart(run: Run, folder: Path) -> dict[str, Any]:
     return _guarded(_run_gcs_restart, run, folder)
 
 
-def _set_param(port: int, sysids: list[int], name: str, value: float, timeout: float) -> None:
-    """PARAM_SET on every vehicle until each echoes it, from a pymavlink peer on the fleet's
-    UDP port before the ground station binds it (loss: it is sent again)."""
+def set_fleet_param(
+    port: int, sysids: list[int], name: str, value: float, timeout: float = 30.0
+) -> None:
+    """PARAM_SET ``name`` on every vehicle until each one's PARAM_VALUE echoes ``value``,
+    from a pymavlink peer on the fleet's UDP port before the ground station binds it (a
+    vehicle's heartbeat first, which tells it where to send; loss: sent again). Raises
+    RuntimeError naming what was not heard within ``timeout`` s (each step)."""
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
     try:
+        if conn.recv_match(type="HEARTBEAT", blocking=True, timeout=timeout) is None:
+            raise RuntimeError(f"no vehicle's heartbeat on port {port} within {timeout:g} s")
         pending, deadline = set(sysids), time.monotonic() + timeout
         while pending:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{name} not set on {sorted(pending)}")
             for sysid in pending:
-                conn.mav.param_set_send(sysid, 1, name.encode(), value, M_REAL32)
+                conn.mav.param_set_send(
+                    sysid, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
+                )
             end = time.monotonic() + 0.5
             while time.monotonic() < end:
                 msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
@@ -375,9 +384,6 @@ def _set_param(port: int, sysids: list[int], name: str, value: float, timeout: f
                     pending.discard(msg.get_srcSystem())
     finally:
         conn.close()
-
-
-M_REAL32 = 9  # MAV_PARAM_TYPE_REAL32
 
 
 def _line_counts(run_dir: Path) -> dict[str, int]:
@@ -393,7 +399,7 @@ def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> d
     fleet, stats_path, run_dir = folder / "fleet.yaml", folder / "sim_stats.json", folder / "run"
     port = _free_udp_port()
     sim = _start_sim(run, folder, procs, port)
-    _set_param(port, list(range(1, p["vehicles"] + 1)), *HOLD_PARAM, timeout=60.0)
+    set_fleet_param(port, list(range(1, p["vehicles"] + 1)), *HOLD_PARAM, timeout=60.0)
     base = [sys.executable, "-m", "gcs", "run", "--fleet", fleet, "--view", "lines"]
     limit = ["--time-limit", MAVLINK_TIME_LIMIT_S]
     first = _start([*base, "--out", run_dir, *limit], folder / "gcs-1.log", procs)
@@ -434,16 +440,8 @@ def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> d
     code = _wait(lambda: second.poll() is not None, WAIT_S, events.progress, DEPLOY_CAP_S)
     code = _stop(second, signal.SIGINT, WAIT_S) if not code else second.returncode
     deployed_in = round((time.monotonic() - killed_at) * SPEEDUP, 2)
-    stats: dict[str, Any] = {}
-    _stop(sim, signal.SIGTERM, 60)
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        stats = json.loads(stats_path.read_text())
-    vehicles = stats.get("vehicles", [])
-    airborne = [v["sysid"] for v in vehicles if v["armed"] or v["position"][2] > 0.02]
-    lost, problems = check_logs(run_dir, before)
-    summary: dict[str, Any] = {}
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        summary = json.loads((run_dir / "summary.json").read_text())
+    end = _end_run(sim, stats_path, run_dir, before)
+    summary = end.summary
     restored = (
         code == 0 and summary.get("los3_fraction") == 1.0 and bool(summary.get("localizable"))
     )
@@ -459,13 +457,7 @@ def _run_gcs_restart(run: Run, folder: Path, procs: list[subprocess.Popen]) -> d
         recoverable=True,  # every vehicle is still there: nothing but the GCS was lost
         restored=restored,
         restore_s=deployed_in if restored else None,
-        airborne_at_exit=len(airborne) if vehicles else None,
-        flying_at_end=None,
-        airborne_sysids=airborne,
-        **_collisions(summary, vehicles),
-        hazard_incursions=0,
-        log_lines_lost=lost,
-        log_problems=problems,
+        **end.fields(),
         reason=reason,
         gcs_exit=code,
         stations_before_kill=kept,
@@ -609,6 +601,62 @@ def check_logs(run_dir: Path, before: dict[str, int] | None = None) -> tuple[int
     return lost, problems
 
 
+@dataclass
+class _EndedRun:
+    """What a MAVLink run left behind: the simulator's final vehicles and links, the GCS's
+    summary, and the check of its logs."""
+
+    vehicles: list[dict[str, Any]]
+    links: list[dict[str, Any]]
+    summary: dict[str, Any]
+    log_lines_lost: int
+    log_problems: list[str]
+
+    def fields(self) -> dict[str, Any]:
+        """The row's fields every MAVLink run has alike."""
+        airborne = [v["sysid"] for v in self.vehicles if v["armed"] or v["position"][2] > 0.02]
+        return {
+            "airborne_at_exit": len(airborne) if self.vehicles else None,
+            "flying_at_end": None,
+            "airborne_sysids": airborne,
+            **_collisions(self.summary, self.vehicles),
+            "hazard_incursions": 0,
+            "log_lines_lost": self.log_lines_lost,
+            "log_problems": self.log_problems,
+        }
+
+
+def _end_run(
+    sim: subprocess.Popen, stats_path: Path, run_dir: Path, before: dict[str, int] | None = None
+) -> _EndedRun:
+    """Stop the simulator (it writes its final state), then read that state, the GCS's
+    summary and its logs (``before``: the line counts of a killed first GCS)."""
+    stats: dict[str, Any] = {}
+    _stop(sim, signal.SIGTERM, 60)
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        stats = json.loads(stats_path.read_text())
+    lost, problems = check_logs(run_dir, before)
+    summary: dict[str, Any] = {}
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        summary = json.loads((run_dir / "summary.json").read_text())
+    return _EndedRun(stats.get("vehicles", []), stats.get("links", []), summary, lost, problems)
+
+
+def _collisions(summary: dict[str, Any], vehicles: list[dict[str, Any]]) -> dict[str, int]:
+    """Collisions of a MAVLink run by the simulator's truth: its wall contacts and its
+    UAV-UAV contact pairs (each vehicle of a pair counts it). ``gcs_collisions`` is what the
+    GCS counted on the positions it was told, which a lossy link leaves stale: one frame of
+    two vehicles 0.49 m apart by their last reports (0.5 m is a contact), none in truth."""
+    walls = sum(int(v.get("collisions", 0)) for v in vehicles)
+    pairs = sum(int(v.get("uav_contacts", 0)) for v in vehicles) // 2
+    return {
+        "collisions": walls + pairs,
+        "sim_wall_contacts": walls,
+        "sim_uav_contacts": pairs,
+        "gcs_collisions": int(summary.get("collisions", 0)),
+    }
+
+
 def run_mavlink(run: Run, folder: Path) -> dict[str, Any]:
     """One MAVLink run's row. Never raises: a failure is a row, its processes stopped."""
     return _guarded(_run_mavlink, run, folder)
@@ -733,18 +781,10 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
     else:
         notes.append("never deployed")
     code = _stop(gcs, signal.SIGINT, WAIT_S)  # stops a run still positioning tags
-    stats: dict[str, Any] = {}
-    _stop(sim, signal.SIGTERM, 60)
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        stats = json.loads(stats_path.read_text())
-    vehicles = stats.get("vehicles", [])
-    airborne = [v["sysid"] for v in vehicles if v["armed"] or v["position"][2] > 0.02]
-    if not vehicles:
+    end = _end_run(sim, stats_path, run_dir)
+    summary = end.summary
+    if not end.vehicles:
         notes.append("no simulator stats: vehicles' final state unknown")
-    lost, problems = check_logs(run_dir)
-    summary: dict[str, Any] = {}
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        summary = json.loads((run_dir / "summary.json").read_text())
     restored = summary.get("los3_fraction") == 1.0 and bool(summary.get("localizable"))
     restore_s = None
     if isinstance(retired, dict):
@@ -761,20 +801,14 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
         reason = "; ".join(
             [*notes, f"los3 {summary.get('los3_fraction')}, spares parked {len(parked)}"]
         )
-    links = stats.get("links", [])
+    links = end.links
     return _row(
         run,
         status="ok",
         recoverable=recoverable,
         restored=restored,
         restore_s=restore_s,
-        airborne_at_exit=len(airborne) if vehicles else None,
-        flying_at_end=None,
-        airborne_sysids=airborne,
-        **_collisions(summary, vehicles),
-        hazard_incursions=0,
-        log_lines_lost=lost,
-        log_problems=problems,
+        **end.fields(),
         reason=reason,
         gcs_exit=code,
         retired_sysid=retired["sysid"] if isinstance(retired, dict) else None,
@@ -791,21 +825,6 @@ def _run_mavlink(run: Run, folder: Path, procs: list[subprocess.Popen]) -> dict[
 
 
 # ----- the table ---------------------------------------------------------------------------
-def _collisions(summary: dict[str, Any], vehicles: list[dict[str, Any]]) -> dict[str, int]:
-    """Collisions of a MAVLink run by the simulator's truth: its wall contacts and its
-    UAV-UAV contact pairs (each vehicle of a pair counts it). ``gcs_collisions`` is what the
-    GCS counted on the positions it was told, which a lossy link leaves stale: one frame of
-    two vehicles 0.49 m apart by their last reports (0.5 m is a contact), none in truth."""
-    walls = sum(int(v.get("collisions", 0)) for v in vehicles)
-    pairs = sum(int(v.get("uav_contacts", 0)) for v in vehicles) // 2
-    return {
-        "collisions": walls + pairs,
-        "sim_wall_contacts": walls,
-        "sim_uav_contacts": pairs,
-        "gcs_collisions": int(summary.get("collisions", 0)),
-    }
-
-
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.1f}"
 

@@ -13,7 +13,6 @@ its failsafe would have): the resumed run must take it as a ground spare and fly
 from __future__ import annotations
 
 import json
-import os
 import signal
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.bench_faults import set_fleet_param
 from tests.e2e.helpers import Gcs, Listener, Sim, assert_all_landed, wait_for
 
 VEHICLES = 12  # of 12, spares still fly when the first flown stations register
@@ -28,34 +28,6 @@ VEHICLES = 12  # of 12, spares still fly when the first flown stations register
 # after losing offboard setpoints (then lands), ArduPilot's GCS failsafe waits this long for
 # a heartbeat (at its maximum, 120 s; meanwhile GUIDED stops and hovers on a velocity timeout).
 HOLD_PARAMS = {"px4": ("COM_FAIL_ACT_T", 300.0), "ardupilot": ("FS_GCS_TIMEOUT", 120.0)}
-
-
-def set_param(port: int, sysids: list[int], name: str, value: float, timeout: float = 30.0):
-    """PARAM_SET ``name`` on each vehicle until its PARAM_VALUE echoes ``value`` (a pymavlink
-    peer on the fleet's UDP port, before any ground station binds it)."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
-    try:
-        wait_for(lambda: conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5), 30,
-                 "a vehicle's heartbeat")  # fmt: skip
-        pending = set(sysids)
-        deadline = time.monotonic() + timeout
-        while pending:
-            assert time.monotonic() < deadline, f"{name} not set on {sorted(pending)}"
-            for sysid in pending:
-                conn.mav.param_set_send(
-                    sysid, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
-                )
-            end = time.monotonic() + 0.5
-            while time.monotonic() < end:
-                msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
-                if msg is not None and msg.param_id == name and abs(msg.param_value - value) < 1e-3:
-                    pending.discard(msg.get_srcSystem())
-    finally:
-        conn.close()
 
 
 def land_while_down(port: int, sysid: int) -> None:
@@ -90,7 +62,7 @@ def test_gcs_killed_mid_deployment_resumes_and_completes(tmp_path: Path, flavor:
     try:
         first_engine = None
         name, value = HOLD_PARAMS[flavor]
-        set_param(sim.port, sysids, name, value)
+        set_fleet_param(sim.port, sysids, name, value)
         first = Gcs(sim.fleet_path, run, "--exit-when-deployed", "--time-limit", "400")
         first_engine = first.wait_event(lambda e: e["event"] == "engine_created", 300, "engine")
         surveyed = set(first_engine["first_three"])
