@@ -213,12 +213,10 @@ class TagPositioning:
         return state.disagree >= DIVERGED_FIXES
 
     def _restart(self, state: _Tag) -> None:
-        """Drop a tracker gone wrong (returns None, the tracker now); the caller starts a new
-        one at the fix, if there is one."""
+        """Drop a tracker gone wrong; the caller starts a new one at the fix, if there is one."""
         self.restarts += 1
         state.disagree = 0
         state.tracker = None
-        return None
 
     def _fix(self, state: _Tag, t: float) -> None:
         """A one-shot fix from every anchor's latest smoothed range (numpy, no scipy)."""
@@ -252,7 +250,8 @@ class TagPositioning:
             self._fix(state, t)
         fix, hdop, count, los = state.fix
         if tracker is not None and fresh_fix and self._diverged(state):
-            tracker = self._restart(state)  # None: started again below
+            self._restart(state)
+            tracker = None  # started again below, at the fix
         if tracker is not None:
             dt = t - state.last_time
             if dt > 0:
@@ -262,7 +261,8 @@ class TagPositioning:
                 if tracker.update_range(self.anchors[anchor], r, hint, cov).applied:
                     self.ranges_used += 1
             if not self._on_floor(tracker.position):  # slid onto the mirror image
-                tracker = self._restart(state)
+                self._restart(state)
+                tracker = None
         if tracker is None:
             if fix is None or hdop > START_HDOP:
                 self.estimates.pop(tag, None)  # (re)started with no fix to start from

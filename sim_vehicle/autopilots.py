@@ -654,8 +654,7 @@ class ArduPilotVehicle(Vehicle):
     def reports_critical(self, now: float) -> bool:
         # Any failsafe flag, armed or not (GCS_MAVLINK_Copter::vehicle_system_status); the GCS
         # one (Copter::failsafe_gcs_check) is set while SYSID_MYGCS is unheard, landed too.
-        unheard = self.gcs_seen and now - self.last_gcs_t > self.gcs_timeout()
-        return unheard or super().reports_critical(now)
+        return self.gcs_unheard(now) or super().reports_critical(now)
 
     def on_gcs_lost(self, now: float) -> None:
         def land() -> None:

@@ -629,14 +629,17 @@ class Vehicle:
             action = self.failsafe_action[1]
             self.failsafe_action = None
             action()
-        lost = self.gcs_seen and now - self.last_gcs_t > self.gcs_timeout()
-        if self.armed and lost and not self.gcs_lost:
+        if self.armed and self.gcs_unheard(now) and not self.gcs_lost:
             self.gcs_lost = True
             self.on_gcs_lost(now)
         self.check_failsafes(now)
 
     def gcs_timeout(self) -> float:
         return math.inf
+
+    def gcs_unheard(self, now: float) -> bool:
+        """A ground station was heard, but not for longer than the GCS timeout."""
+        return self.gcs_seen and now - self.last_gcs_t > self.gcs_timeout()
 
     def on_gcs_lost(self, now: float) -> None:
         pass
